@@ -1,0 +1,212 @@
+//! Behaviour learning in imagination (seed-code §6): truncated-normal actor, critic with a slow
+//! (hard-copied) target, imagination from every posterior state, λ-returns, dynamics backprop.
+
+use candle_core::{Result, Tensor, D};
+use reverie_nn::dist::{unit_normal_log_prob, TruncNormal};
+use reverie_nn::layers::sigmoid;
+use reverie_nn::{AdamConfig, Linear, Mlp, Noise, Vb};
+use serde::{Deserialize, Serialize};
+
+use crate::model::{MlpConfig, State, WorldModel};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardNormConfig {
+    pub momentum: f64,
+    pub scale: f64,
+    pub eps: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct BehaviorConfig {
+    pub actor: MlpConfig,
+    pub critic: MlpConfig,
+    pub actor_min_std: f64,
+    /// Entropy bonus η (Dreamer on the task reward: 1e-4).
+    pub actor_ent: f64,
+    pub imag_horizon: usize,
+    pub discount: f64,
+    pub discount_lambda: f64,
+    /// Slow critic: hard copy every this many updates (fraction 1), including update 0 (Q17).
+    pub slow_target_update: u64,
+    /// Reward normalisation (momentum 1.0 = off; exploration agents use 0.95).
+    pub reward_norm: RewardNormConfig,
+    pub actor_opt: AdamConfig,
+    pub critic_opt: AdamConfig,
+}
+
+impl Default for RewardNormConfig {
+    fn default() -> Self {
+        RewardNormConfig {
+            momentum: 1.0,
+            scale: 1.0,
+            eps: 1e-8,
+        }
+    }
+}
+
+impl Default for BehaviorConfig {
+    fn default() -> Self {
+        BehaviorConfig {
+            actor: MlpConfig::default(),
+            critic: MlpConfig::default(),
+            actor_min_std: 0.1,
+            actor_ent: 1e-4,
+            imag_horizon: 15,
+            discount: 0.99,
+            discount_lambda: 0.95,
+            slow_target_update: 100,
+            reward_norm: RewardNormConfig::default(),
+            actor_opt: AdamConfig::with_lr(8e-5),
+            critic_opt: AdamConfig::with_lr(8e-5),
+        }
+    }
+}
+
+/// Actor: MLP → mean head and std head; μ = tanh(out), σ = 2·sigmoid(s/2) + min_std.
+pub struct Actor {
+    pub mlp: Mlp,
+    pub mean: Linear,
+    pub std: Linear,
+    pub min_std: f64,
+}
+
+impl Actor {
+    /// Parameters `l{i}.*`, `mean.*`, `std.*` under the builder's prefix.
+    pub fn new(vb: &mut Vb, feat: usize, action_dim: usize, cfg: &BehaviorConfig) -> Result<Self> {
+        let mlp = Mlp::new(vb, feat, cfg.actor.units, cfg.actor.layers, None)?;
+        let mean = Linear::new(&mut vb.pp("mean"), cfg.actor.units, action_dim, true)?;
+        let std = Linear::new(&mut vb.pp("std"), cfg.actor.units, action_dim, true)?;
+        Ok(Actor {
+            mlp,
+            mean,
+            std,
+            min_std: cfg.actor_min_std,
+        })
+    }
+
+    pub fn dist(&self, feat: &Tensor) -> Result<TruncNormal> {
+        let h = self.mlp.hidden(feat)?;
+        let mean = self.mean.forward(&h)?.tanh()?;
+        let s = self.std.forward(&h)?;
+        let std = (sigmoid(&s.affine(0.5, 0.0)?)?.affine(2.0, 0.0)? + self.min_std)?;
+        Ok(TruncNormal::new(mean, std))
+    }
+}
+
+/// λ-returns (seed-code §6.4): R_{H} = v_H; R_t = r_t + d·[(1−λ)·v_{t+1} + λ·R_{t+1}] for
+/// t = H−1..0. `reward`, `value`: (H+1, N). Returns (H, N) for t = 0..H−1.
+pub fn lambda_return(
+    reward: &Tensor,
+    value: &Tensor,
+    discount: f64,
+    lambda: f64,
+) -> Result<Tensor> {
+    let h = reward.dim(0)? - 1;
+    let mut next = value.get(h)?;
+    let mut out = Vec::with_capacity(h);
+    for t in (0..h).rev() {
+        let v1 = value.get(t + 1)?;
+        let mix = ((v1 * (1.0 - lambda))? + (&next * lambda)?)?;
+        let r = (reward.get(t)? + (mix * discount)?)?;
+        out.push(r.clone());
+        next = r;
+    }
+    out.reverse();
+    Tensor::stack(&out, 0)
+}
+
+/// An imagined rollout: feats (H+1, N, F) (t = 0 is the start), the actor distributions at
+/// t = 0..H−1 and the actions taken.
+pub struct Imagined {
+    pub feat: Tensor,
+    pub dists: Vec<TruncNormal>,
+    pub actions: Vec<Tensor>,
+}
+
+/// Rolls the prior for `horizon` steps from `start` (detached) with actions sampled from the
+/// actor on stop-gradient features (seed-code §6.2). `wm` should be a frozen view: gradients then
+/// flow from the features through the dynamics into the actions and the actor only.
+pub fn imagine(
+    wm: &WorldModel,
+    actor: &Actor,
+    start: &State,
+    horizon: usize,
+    noise: &mut dyn Noise,
+) -> Result<Imagined> {
+    let mut state = start.detach();
+    let mut feats = vec![wm.rssm.state_feat(&state)?];
+    let mut dists = Vec::with_capacity(horizon);
+    let mut actions = Vec::with_capacity(horizon);
+    for _ in 0..horizon {
+        let f = feats.last().unwrap().detach();
+        let d = actor.dist(&f)?;
+        let eps = noise.normal(d.mean.dims(), f.device())?;
+        let a = d.sample(&eps)?;
+        state = wm.rssm.img_step(&state, &a, noise, true)?;
+        feats.push(wm.rssm.state_feat(&state)?);
+        dists.push(d);
+        actions.push(a);
+    }
+    Ok(Imagined {
+        feat: Tensor::stack(&feats, 0)?,
+        dists,
+        actions,
+    })
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct AcLosses {
+    pub actor_loss: f32,
+    pub critic_loss: f32,
+    pub actor_ent: f32,
+    pub reward_mean: f32,
+    pub return_mean: f32,
+    pub value_mean: f32,
+}
+
+/// The actor and critic losses of seed-code §6.5 from an imagined rollout.
+/// `reward` (H+1, N) already normalised; `slow_value` (H+1, N) from the slow critic.
+/// Returns (actor loss, critic loss on detached features, targets).
+pub fn ac_losses(
+    critic: &Mlp,
+    imag: &Imagined,
+    reward: &Tensor,
+    slow_value: &Tensor,
+    cfg: &BehaviorConfig,
+) -> Result<(Tensor, Tensor, AcLosses)> {
+    let h = imag.dists.len();
+    let dev = reward.device();
+    let target = lambda_return(reward, slow_value, cfg.discount, cfg.discount_lambda)?; // (H, N)
+                                                                                        // w_t = Π_{i<t} d_i = γ^t (no discount head).
+    let w: Vec<f32> = (0..=h)
+        .map(|t| cfg.discount.powi(t as i32) as f32)
+        .collect();
+    let w = Tensor::from_vec(w, (h + 1, 1), dev)?;
+    // Actor (actor_grad = dynamics): objective_t = R_{t+1} + η·H(π_t), t = 0..H−2.
+    let ents: Vec<Tensor> = imag.dists[..h - 1]
+        .iter()
+        .map(|d| d.entropy())
+        .collect::<Result<_>>()?;
+    let ent = Tensor::stack(&ents, 0)?; // (H−1, N)
+    let objective = (target.narrow(0, 1, h - 1)? + (&ent * cfg.actor_ent)?)?;
+    let actor_loss = objective
+        .broadcast_mul(&w.narrow(0, 0, h - 1)?)?
+        .mean_all()?
+        .neg()?;
+    // Critic: −mean w_t log N(sg R_t; critic(sg feat_t), 1), t = 0..H−1.
+    let feat = imag.feat.narrow(0, 0, h)?.detach();
+    let v = critic.forward(&feat)?; // (H, N, 1)
+    let lp = unit_normal_log_prob(&target.detach().unsqueeze(D::Minus1)?, &v, 1)?;
+    let critic_loss = lp.broadcast_mul(&w.narrow(0, 0, h)?)?.mean_all()?.neg()?;
+    let info = AcLosses {
+        actor_loss: actor_loss.to_scalar::<f32>()?,
+        critic_loss: critic_loss.to_scalar::<f32>()?,
+        actor_ent: ent.mean_all()?.to_scalar::<f32>()?,
+        reward_mean: reward.mean_all()?.to_scalar::<f32>()?,
+        return_mean: target.mean_all()?.to_scalar::<f32>()?,
+        value_mean: slow_value.mean_all()?.to_scalar::<f32>()?,
+    };
+    Ok((actor_loss, critic_loss, info))
+}

@@ -1,0 +1,403 @@
+//! The Dreamer learner: world model + actor-critic with their three optimisers, one update step
+//! (seed-code §15) and acting (seed-code §6.6).
+
+use candle_core::{Device, Result, Tensor};
+use reverie_nn::norm::StreamNorm;
+use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
+use serde::{Deserialize, Serialize};
+
+use crate::behavior::{ac_losses, imagine, Actor, BehaviorConfig};
+use crate::model::{Batch, ModelConfig, ObsSpace, State, WorldModel};
+
+/// Model and behaviour configuration (the parts a checkpoint must reproduce exactly).
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    pub model: ModelConfig,
+    pub behavior: BehaviorConfig,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct UpdateMetrics {
+    pub model_loss: f32,
+    pub kl_loss: f32,
+    pub obs_loss: f32,
+    pub reward_loss: f32,
+    pub model_kl: f32,
+    pub prior_ent: f32,
+    pub post_ent: f32,
+    pub model_grad_norm: f32,
+    pub actor_loss: f32,
+    pub critic_loss: f32,
+    pub actor_ent: f32,
+    pub actor_grad_norm: f32,
+    pub critic_grad_norm: f32,
+    pub imag_reward: f32,
+    pub imag_return: f32,
+    pub imag_value: f32,
+    /// Parameters that got no gradient in this update (must stay empty).
+    #[serde(skip)]
+    pub missing_grads: Vec<String>,
+}
+
+/// The carried acting state: the last posterior and the action sent to the env.
+#[derive(Clone, Debug)]
+pub struct ActState {
+    pub latent: State,
+    pub action: Tensor,
+}
+
+pub struct Dreamer {
+    pub cfg: AgentConfig,
+    pub dev: Device,
+    pub store: ParamStore,
+    pub wm: WorldModel,
+    /// Detached views sharing storage with `wm` (imagination and acting).
+    pub wm_frozen: WorldModel,
+    pub actor: Actor,
+    pub actor_frozen: Actor,
+    pub critic: Mlp,
+    pub slow_critic: Mlp,
+    pub model_opt: Adam,
+    pub actor_opt: Adam,
+    pub critic_opt: Adam,
+    pub reward_norm: StreamNorm,
+    /// Actor-critic updates done (drives the slow-critic copy).
+    pub updates: u64,
+}
+
+impl Dreamer {
+    pub fn new(
+        cfg: &AgentConfig,
+        obs: &ObsSpace,
+        action_dim: usize,
+        rng: &mut Rng,
+        dev: &Device,
+    ) -> Result<Self> {
+        let mut store = ParamStore::new();
+        let (wm, actor, critic) = {
+            let mut vb = Vb::trainable(&mut store, rng, dev);
+            let wm = WorldModel::new(&mut vb, &cfg.model, obs, action_dim)?;
+            let feat = wm.feat_dim();
+            let b = &cfg.behavior;
+            let actor = Actor::new(&mut vb.pp("actor"), feat, action_dim, b)?;
+            let critic = Mlp::new(
+                &mut vb.pp("critic"),
+                feat,
+                b.critic.units,
+                b.critic.layers,
+                Some(1),
+            )?;
+            Mlp::new(
+                &mut vb.pp("critic_slow"),
+                feat,
+                b.critic.units,
+                b.critic.layers,
+                Some(1),
+            )?;
+            (wm, actor, critic)
+        };
+        // The slow critic starts as a copy of the critic (deepcopy in the reference).
+        store.copy_prefix("critic.", "critic_slow.")?;
+        let (wm_frozen, actor_frozen, slow_critic) = {
+            let mut vb = Vb::frozen(&mut store, dev);
+            let wm_frozen = WorldModel::new(&mut vb, &cfg.model, obs, action_dim)?;
+            let feat = wm_frozen.feat_dim();
+            let b = &cfg.behavior;
+            let actor_frozen = Actor::new(&mut vb.pp("actor"), feat, action_dim, b)?;
+            let slow = Mlp::new(
+                &mut vb.pp("critic_slow"),
+                feat,
+                b.critic.units,
+                b.critic.layers,
+                Some(1),
+            )?;
+            (wm_frozen, actor_frozen, slow)
+        };
+        let group = |prefixes: &[&str]| -> Vec<(String, candle_core::Var)> {
+            store
+                .vars()
+                .iter()
+                .filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p)))
+                .cloned()
+                .collect()
+        };
+        let model_opt = Adam::new(
+            group(&["encoder.", "rssm.", "decoder.", "heads."]),
+            cfg.model.opt.clone(),
+        )?;
+        let actor_opt = Adam::new(group(&["actor."]), cfg.behavior.actor_opt.clone())?;
+        let critic_opt = Adam::new(group(&["critic."]), cfg.behavior.critic_opt.clone())?;
+        let rn = &cfg.behavior.reward_norm;
+        Ok(Dreamer {
+            cfg: cfg.clone(),
+            dev: dev.clone(),
+            store,
+            wm,
+            wm_frozen,
+            actor,
+            actor_frozen,
+            critic,
+            slow_critic,
+            model_opt,
+            actor_opt,
+            critic_opt,
+            reward_norm: StreamNorm::new(rn.momentum, rn.scale, rn.eps),
+            updates: 0,
+        })
+    }
+
+    /// One world-model update followed by one actor-critic update (seed-code §15, Dreamer on
+    /// the task reward: reward_fn = reward head mean).
+    pub fn update(&mut self, batch: &Batch, noise: &mut dyn Noise) -> Result<UpdateMetrics> {
+        let mut m = UpdateMetrics::default();
+        // World model.
+        let (loss, out, wm) = self.wm.loss(batch, noise)?;
+        let grads = loss.backward()?;
+        let info = self.model_opt.step(&grads)?;
+        drop(grads);
+        m.missing_grads.extend(info.missing);
+        m.model_grad_norm = info.grad_norm;
+        m.model_loss = wm.loss;
+        m.kl_loss = wm.kl_loss;
+        m.obs_loss = wm.obs_loss;
+        m.reward_loss = wm.reward_loss;
+        m.model_kl = wm.model_kl;
+        m.prior_ent = wm.prior_ent;
+        m.post_ent = wm.post_ent;
+
+        // Actor-critic from every posterior state (detached), with the world model frozen.
+        let start = out.observed.flat_states()?.detach();
+        drop(out);
+        let b = &self.cfg.behavior;
+        let imag = imagine(&self.wm_frozen, &self.actor, &start, b.imag_horizon, noise)?;
+        let reward = self.wm_frozen.reward_mean(&imag.feat)?; // (H+1, N)
+        let reward = self.reward_norm.apply(&reward)?;
+        let slow_value = self.slow_critic.forward(&imag.feat)?.squeeze(2)?;
+        let (actor_loss, critic_loss, ac) =
+            ac_losses(&self.critic, &imag, &reward, &slow_value, b)?;
+        let ga = actor_loss.backward()?;
+        let ia = self.actor_opt.step(&ga)?;
+        drop(ga);
+        let gc = critic_loss.backward()?;
+        let ic = self.critic_opt.step(&gc)?;
+        m.missing_grads.extend(ia.missing);
+        m.missing_grads.extend(ic.missing);
+        m.actor_grad_norm = ia.grad_norm;
+        m.critic_grad_norm = ic.grad_norm;
+        m.actor_loss = ac.actor_loss;
+        m.critic_loss = ac.critic_loss;
+        m.actor_ent = ac.actor_ent;
+        m.imag_reward = ac.reward_mean;
+        m.imag_return = ac.return_mean;
+        m.imag_value = ac.value_mean;
+        // Slow target: hard copy at k = 0 and every `slow_target_update` updates after (Q17).
+        if self.updates.is_multiple_of(b.slow_target_update.max(1)) {
+            self.store.copy_prefix("critic.", "critic_slow.")?;
+        }
+        self.updates += 1;
+        Ok(m)
+    }
+
+    pub fn initial_act_state(&self) -> Result<ActState> {
+        Ok(ActState {
+            latent: self.wm.rssm.initial(1, &self.dev)?,
+            action: Tensor::zeros((1, self.wm.action_dim), candle_core::DType::F32, &self.dev)?,
+        })
+    }
+
+    /// One acting step: posterior update from `obs` (a single pre-processed observation with a
+    /// leading batch dim of 1), then the actor's sample (training) or mean (eval).
+    pub fn act(
+        &self,
+        obs: &Tensor,
+        is_first: bool,
+        state: &mut ActState,
+        explore: bool,
+        rng: &mut Rng,
+    ) -> Result<Vec<f32>> {
+        let wm = &self.wm_frozen;
+        let embed = wm.encoder.forward(obs)?;
+        let first = Tensor::new(&[if is_first { 1.0f32 } else { 0.0 }], &self.dev)?;
+        let latent = wm
+            .rssm
+            .obs_step(&state.latent, &state.action, &embed, &first, rng)?;
+        let feat = wm.rssm.state_feat(&latent)?;
+        let dist = self.actor_frozen.dist(&feat)?;
+        let action = if explore {
+            let eps = rng.normal_tensor(dist.mean.dims(), &self.dev)?;
+            dist.sample(&eps)?
+        } else {
+            dist.mode()
+        };
+        let out = action.flatten_all()?.to_vec1::<f32>()?;
+        state.latent = latent;
+        state.action = action;
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{DecoderConfig, EncoderConfig, MlpConfig, RssmConfig};
+
+    /// A small pixel configuration (16×16 frames would not fit the kernels; use 64×64 with
+    /// narrow channels).
+    pub fn tiny_cfg() -> AgentConfig {
+        let mut cfg = AgentConfig::default();
+        cfg.model.encoder = EncoderConfig {
+            cnn_depth: 4,
+            ..Default::default()
+        };
+        cfg.model.decoder = DecoderConfig {
+            cnn_depth: 4,
+            ..Default::default()
+        };
+        cfg.model.rssm = RssmConfig {
+            deter: 16,
+            hidden: 16,
+            stoch: 4,
+            discrete: 4,
+            ..Default::default()
+        };
+        cfg.model.reward_head = MlpConfig {
+            layers: 2,
+            units: 16,
+        };
+        cfg.behavior.actor = MlpConfig {
+            layers: 2,
+            units: 16,
+        };
+        cfg.behavior.critic = MlpConfig {
+            layers: 2,
+            units: 16,
+        };
+        cfg.behavior.imag_horizon = 4;
+        cfg
+    }
+
+    fn random_batch(rng: &mut Rng, obs: &ObsSpace, b: usize, t: usize, a: usize) -> Batch {
+        let dev = Device::Cpu;
+        let obs = match obs {
+            ObsSpace::Pixels {
+                height,
+                width,
+                channels,
+            } => rng
+                .uniform_tensor((b, t, *channels, *height, *width), -0.5, 0.5, &dev)
+                .unwrap(),
+            ObsSpace::State { dim } => rng.normal_tensor((b, t, *dim), &dev).unwrap(),
+        };
+        let mut first = vec![0f32; b * t];
+        for i in 0..b {
+            first[i * t] = 1.0;
+        }
+        Batch {
+            obs,
+            action: rng.uniform_tensor((b, t, a), -1.0, 1.0, &dev).unwrap(),
+            reward: rng.normal_tensor((b, t), &dev).unwrap(),
+            is_first: Tensor::from_vec(first, (b, t), &dev).unwrap(),
+        }
+    }
+
+    fn every_trainable_variable_gets_a_gradient(obs: ObsSpace) {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(0);
+        let mut cfg = tiny_cfg();
+        // Let the reward loss reach the representation too, so all paths are exercised.
+        cfg.model.reward_grad = true;
+        let mut agent = Dreamer::new(&cfg, &obs, 2, &mut rng, &dev).unwrap();
+        let before: Vec<(String, Vec<f32>)> = agent
+            .store
+            .vars()
+            .iter()
+            .map(|(n, v)| {
+                (
+                    n.clone(),
+                    v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+                )
+            })
+            .collect();
+        let batch = random_batch(&mut rng, &obs, 3, 5, 2);
+        let m = agent.update(&batch, &mut rng).unwrap();
+        assert!(
+            m.missing_grads.is_empty(),
+            "no gradient: {:?}",
+            m.missing_grads
+        );
+        assert!(m.model_loss.is_finite() && m.actor_loss.is_finite() && m.critic_loss.is_finite());
+        // Every variable moved (the slow critic by the copy at update 0).
+        for ((name, old), (_, var)) in before.iter().zip(agent.store.vars()) {
+            let new: Vec<f32> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let moved = old.iter().zip(&new).any(|(a, b)| a != b);
+            assert!(moved, "{name} did not change after one update");
+        }
+        let n_opt = agent.model_opt.vars().len()
+            + agent.actor_opt.vars().len()
+            + agent.critic_opt.vars().len();
+        let n_slow = agent.store.vars_with_prefix("critic_slow.").len();
+        assert_eq!(n_opt + n_slow, agent.store.len());
+    }
+
+    #[test]
+    fn every_trainable_variable_gets_a_gradient_pixels() {
+        every_trainable_variable_gets_a_gradient(ObsSpace::Pixels {
+            height: 64,
+            width: 64,
+            channels: 3,
+        });
+    }
+
+    #[test]
+    fn every_trainable_variable_gets_a_gradient_state() {
+        every_trainable_variable_gets_a_gradient(ObsSpace::State { dim: 5 });
+    }
+
+    #[test]
+    fn reference_parameter_counts() {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(0);
+        let obs = ObsSpace::Pixels {
+            height: 64,
+            width: 64,
+            channels: 3,
+        };
+        let agent = Dreamer::new(&AgentConfig::default(), &obs, 6, &mut rng, &dev).unwrap();
+        let count = |p: &str| -> usize {
+            agent
+                .store
+                .vars_with_prefix(p)
+                .iter()
+                .map(|v| v.elem_count())
+                .sum()
+        };
+        // seed-code §5.9 (walker, A = 6).
+        assert_eq!(count("encoder."), 1_551_312);
+        assert_eq!(count("rssm."), 1_247_248);
+        assert_eq!(count("decoder."), 9_886_611);
+        assert_eq!(count("heads.reward."), 971_601);
+        assert_eq!(count("actor."), 976_012);
+        assert_eq!(count("critic."), 971_601);
+        assert_eq!(count("critic_slow."), 971_601);
+        assert_eq!(agent.wm.embed_dim, 1536);
+        assert_eq!(agent.wm.feat_dim(), 1224);
+    }
+
+    #[test]
+    fn acting_returns_bounded_actions() {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(1);
+        let obs = ObsSpace::State { dim: 3 };
+        let agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
+        let mut st = agent.initial_act_state().unwrap();
+        for i in 0..5 {
+            let o = rng.normal_tensor((1, 3), &dev).unwrap();
+            let a = agent
+                .act(&o, i == 0, &mut st, i % 2 == 0, &mut rng)
+                .unwrap();
+            assert_eq!(a.len(), 2);
+            assert!(a.iter().all(|x| x.abs() < 1.0));
+        }
+    }
+}
