@@ -1,0 +1,54 @@
+//! The `reverie` command line: one file per subcommand group.
+
+mod env;
+mod plugins;
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// reverie: model-based unsupervised RL from pixels, with plugin explorers, planners and envs.
+#[derive(Parser, Debug)]
+#[command(name = "reverie", version, about, long_about = None)]
+pub struct Cli {
+    /// Extra plugin folders, searched before REVERIE_PLUGIN_PATH and the executable's folder.
+    #[arg(long = "plugin-path", global = true, value_name = "DIR")]
+    pub plugin_path: Vec<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List and check plugins.
+    #[command(subcommand)]
+    Plugins(plugins::PluginsCommand),
+    /// Run environments.
+    #[command(subcommand)]
+    Env(env::EnvCommand),
+}
+
+impl Cli {
+    /// The plugin registry for this invocation.
+    fn registry(&self) -> anyhow::Result<crate::plugin::Registry> {
+        let mut path = self.plugin_path.clone();
+        path.extend(crate::plugin::default_search_path());
+        Ok(crate::plugin::Registry::discover(path)?)
+    }
+}
+
+/// Parses the arguments and runs the command; errors print as `error: ...` with exit code 1.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Plugins(c) => plugins::run(&cli, c),
+        Command::Env(c) => env::run(&cli, c),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,8 @@
+//! # reverie
+//!
+//! The core runtime: it loads explorers, planners and environments as C-ABI plugins
+//! ([`plugin`]), and (in later modules) trains a DreamerV2 world model with them and serves it
+//! through a step API. The runtime never links MuJoCo or any explorer/planner code.
+
+pub mod cli;
+pub mod plugin;

@@ -1,0 +1,5 @@
+//! The `reverie` command line.
+
+fn main() -> std::process::ExitCode {
+    reverie::cli::main()
+}

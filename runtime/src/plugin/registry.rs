@@ -1,0 +1,225 @@
+use super::manifest::MANIFEST_SUFFIX;
+use super::{
+    Descriptor, Env, Explorer, Kind, Library, Manifest, ManifestPlugin, Planner, PluginError,
+};
+use reverie_sdk::RvExplorerDims;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// The environment variable with extra plugin folders (`:`-separated), searched first.
+pub const PLUGIN_PATH_VAR: &str = "REVERIE_PLUGIN_PATH";
+
+/// The default search path: `REVERIE_PLUGIN_PATH`, then the running executable's folder, and that
+/// folder's parent when it is cargo's `deps/` or `examples/` (so tests and benches find the
+/// workspace's plugins).
+pub fn default_search_path() -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::env::var_os(PLUGIN_PATH_VAR)
+        .map(|v| {
+            std::env::split_paths(&v)
+                .filter(|p| !p.as_os_str().is_empty())
+                .collect()
+        })
+        .unwrap_or_default();
+    if let Some(exe_dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(Path::to_path_buf))
+    {
+        let nested = matches!(
+            exe_dir.file_name().and_then(|n| n.to_str()),
+            Some("deps" | "examples")
+        );
+        if nested {
+            if let Some(up) = exe_dir.parent() {
+                dirs.push(up.to_path_buf());
+            }
+        }
+        dirs.push(exe_dir);
+    }
+    dirs
+}
+
+/// One plugin found through a manifest, before its library is loaded.
+#[derive(Debug, Clone)]
+pub struct Listed {
+    /// What the manifest declares.
+    pub plugin: ManifestPlugin,
+    /// The library beside the manifest.
+    pub library: PathBuf,
+}
+
+/// The plugins of a search path. Listing reads manifests only; libraries load on first use.
+pub struct Registry {
+    search_path: Vec<PathBuf>,
+    listed: Vec<Listed>,
+    skipped: Vec<PluginError>,
+    loaded: Mutex<HashMap<PathBuf, Library>>,
+}
+
+impl Registry {
+    /// Reads every manifest in `search_path` (missing folders are skipped). A malformed manifest
+    /// or one whose library is missing is set aside (see [`skipped`](Self::skipped)) so that one
+    /// broken plugin does not hide the others; an id declared twice is an error.
+    pub fn discover(search_path: Vec<PathBuf>) -> Result<Self, PluginError> {
+        let mut listed: Vec<Listed> = Vec::new();
+        let mut skipped: Vec<PluginError> = Vec::new();
+        let mut seen_libraries: Vec<PathBuf> = Vec::new();
+        for dir in &search_path {
+            let Ok(read) = std::fs::read_dir(dir) else {
+                continue;
+            };
+            let mut manifests: Vec<PathBuf> = read
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.ends_with(MANIFEST_SUFFIX))
+                })
+                .collect();
+            manifests.sort();
+            for mpath in manifests {
+                let library = Manifest::library_for(&mpath).expect("suffix checked");
+                let canonical = library.canonicalize().unwrap_or_else(|_| library.clone());
+                if seen_libraries.contains(&canonical) {
+                    continue; // the same folder reached twice through the search path
+                }
+                if !library.exists() {
+                    skipped.push(PluginError::Manifest {
+                        path: mpath,
+                        reason: format!(
+                            "its library {} is missing; build the plugin (`cargo build --workspace`) or delete the manifest",
+                            library.display()
+                        ),
+                    });
+                    continue;
+                }
+                let manifest = match Manifest::read(&mpath) {
+                    Ok(m) => m,
+                    Err(e) => {
+                        skipped.push(e);
+                        continue;
+                    }
+                };
+                for plugin in manifest.plugins {
+                    if let Some(prev) = listed.iter().find(|l| l.plugin.id == plugin.id) {
+                        return Err(PluginError::DuplicateId {
+                            id: plugin.id,
+                            first: prev.library.clone(),
+                            second: library,
+                        });
+                    }
+                    listed.push(Listed {
+                        plugin,
+                        library: library.clone(),
+                    });
+                }
+                seen_libraries.push(canonical);
+            }
+        }
+        Ok(Self {
+            search_path,
+            listed,
+            skipped,
+            loaded: Mutex::new(HashMap::new()),
+        })
+    }
+
+    /// [`discover`](Self::discover) over [`default_search_path`].
+    pub fn discover_default() -> Result<Self, PluginError> {
+        Self::discover(default_search_path())
+    }
+
+    /// The folders searched.
+    pub fn search_path(&self) -> &[PathBuf] {
+        &self.search_path
+    }
+
+    /// Every plugin the manifests declare, in search order.
+    pub fn listed(&self) -> &[Listed] {
+        &self.listed
+    }
+
+    /// Manifests that were set aside, with the reason for each.
+    pub fn skipped(&self) -> &[PluginError] {
+        &self.skipped
+    }
+
+    /// Loads (once) and returns the library at `path`.
+    pub fn library(&self, path: &Path) -> Result<Library, PluginError> {
+        let mut loaded = self.loaded.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(l) = loaded.get(path) {
+            return Ok(l.clone());
+        }
+        let lib = Library::load(path)?;
+        loaded.insert(path.to_path_buf(), lib.clone());
+        Ok(lib)
+    }
+
+    /// The validated descriptor of plugin `id`, loading its library.
+    pub fn descriptor(&self, id: &str) -> Result<Descriptor, PluginError> {
+        let listed = self
+            .listed
+            .iter()
+            .find(|l| l.plugin.id == id)
+            .ok_or_else(|| PluginError::NotFound {
+                id: id.into(),
+                searched: self
+                    .search_path
+                    .iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(":"),
+            })?;
+        let lib = self.library(&listed.library)?;
+        Ok(lib
+            .plugins
+            .into_iter()
+            .find(|p| p.id == id)
+            .expect("manifest checked against the library"))
+    }
+
+    fn of_kind(&self, id: &str, expected: Kind) -> Result<Descriptor, PluginError> {
+        let d = self.descriptor(id)?;
+        if d.kind != expected {
+            return Err(PluginError::WrongKind {
+                id: id.into(),
+                expected,
+                actual: d.kind,
+            });
+        }
+        Ok(d)
+    }
+
+    /// Creates an explorer instance.
+    pub fn explorer(
+        &self,
+        id: &str,
+        config_toml: &str,
+        dims: RvExplorerDims,
+    ) -> Result<Explorer, PluginError> {
+        Explorer::create(self.of_kind(id, Kind::Explorer)?, config_toml, dims)
+    }
+
+    /// Creates a planner instance for actions within `[low, high]`.
+    pub fn planner(
+        &self,
+        id: &str,
+        config_toml: &str,
+        low: &[f32],
+        high: &[f32],
+        seed: u64,
+    ) -> Result<Planner, PluginError> {
+        Planner::create(
+            self.of_kind(id, Kind::Planner)?,
+            config_toml,
+            low,
+            high,
+            seed,
+        )
+    }
+
+    /// Creates an environment instance.
+    pub fn env(&self, id: &str, config_toml: &str) -> Result<Env, PluginError> {
+        Env::create(self.of_kind(id, Kind::Env)?, config_toml)
+    }
+}
