@@ -185,6 +185,30 @@ pub struct WmMetrics {
     pub post_ent: f32,
 }
 
+/// KL balancing (balance 0.8, forward = False; seed-code §5.6) with free nats:
+/// `lhs = KL(post ‖ sg(prior))`, `rhs = KL(sg(post) ‖ prior)`, loss = (1−balance)·max(mean lhs,
+/// free) + balance·max(mean rhs, free) (on the batch means when `free_avg`, the reference's
+/// setting). Logits (..., groups, classes). Returns (loss, per-step lhs KL).
+pub fn kl_balance(post: &Tensor, prior: &Tensor, kl: &KlConfig) -> Result<(Tensor, Tensor)> {
+    let kl_lhs = categorical_kl(post, &prior.detach())?;
+    let kl_rhs = categorical_kl(&post.detach(), prior)?;
+    let (lhs, rhs) = if kl.free_avg {
+        let free = Tensor::new(kl.free as f32, post.device())?;
+        (
+            kl_lhs.mean_all()?.maximum(&free)?,
+            kl_rhs.mean_all()?.maximum(&free)?,
+        )
+    } else {
+        (
+            kl_lhs.maximum(kl.free)?.mean_all()?,
+            kl_rhs.maximum(kl.free)?.mean_all()?,
+        )
+    };
+    let mix = 1.0 - kl.balance;
+    let loss = ((lhs * mix)? + (rhs * (1.0 - mix))?)?;
+    Ok((loss, kl_lhs))
+}
+
 pub struct WorldModel {
     pub cfg: ModelConfig,
     pub obs_space: ObsSpace,
@@ -253,26 +277,9 @@ impl WorldModel {
         let feat = observed.feat()?; // (B, T, F)
         let flat_feat = feat.reshape((b * t, self.feat_dim()))?;
 
-        // KL balancing (balance 0.8, forward = False) with free nats on the batch means.
         let post = &observed.post_logits;
         let prior = &observed.prior_logits;
-        let kl_lhs = categorical_kl(post, &prior.detach())?; // trains the posterior
-        let kl_rhs = categorical_kl(&post.detach(), prior)?; // trains the prior
-        let kl = &self.cfg.kl;
-        let (lhs, rhs) = if kl.free_avg {
-            let free = Tensor::new(kl.free as f32, batch.obs.device())?;
-            (
-                kl_lhs.mean_all()?.maximum(&free)?,
-                kl_rhs.mean_all()?.maximum(&free)?,
-            )
-        } else {
-            (
-                kl_lhs.maximum(kl.free)?.mean_all()?,
-                kl_rhs.maximum(kl.free)?.mean_all()?,
-            )
-        };
-        let mix = 1.0 - kl.balance;
-        let kl_loss = ((lhs * mix)? + (rhs * (1.0 - mix))?)?;
+        let (kl_loss, kl_lhs) = kl_balance(post, prior, &self.cfg.kl)?;
 
         // Observation: −log N(obs; dec(feat), 1) summed over the event, mean over B·T.
         let obs_mean = self.decoder.forward(&flat_feat)?;

@@ -6,7 +6,7 @@ use reverie_nn::norm::StreamNorm;
 use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
 use serde::{Deserialize, Serialize};
 
-use crate::behavior::{ac_losses, imagine, Actor, BehaviorConfig};
+use crate::behavior::{ac_losses, imagine, AcLosses, Actor, BehaviorConfig, Imagined};
 use crate::model::{Batch, ModelConfig, ObsSpace, State, WorldModel};
 
 /// Model and behaviour configuration (the parts a checkpoint must reproduce exactly).
@@ -169,13 +169,7 @@ impl Dreamer {
         // Actor-critic from every posterior state (detached), with the world model frozen.
         let start = out.observed.flat_states()?.detach();
         drop(out);
-        let b = &self.cfg.behavior;
-        let imag = imagine(&self.wm_frozen, &self.actor, &start, b.imag_horizon, noise)?;
-        let reward = self.wm_frozen.reward_mean(&imag.feat)?; // (H+1, N)
-        let reward = self.reward_norm.apply(&reward)?;
-        let slow_value = self.slow_critic.forward(&imag.feat)?.squeeze(2)?;
-        let (actor_loss, critic_loss, ac) =
-            ac_losses(&self.critic, &imag, &reward, &slow_value, b)?;
+        let (actor_loss, critic_loss, ac, _) = self.ac_losses(&start, noise)?;
         let ga = actor_loss.backward()?;
         let ia = self.actor_opt.step(&ga)?;
         drop(ga);
@@ -191,12 +185,31 @@ impl Dreamer {
         m.imag_reward = ac.reward_mean;
         m.imag_return = ac.return_mean;
         m.imag_value = ac.value_mean;
+        let b = &self.cfg.behavior;
         // Slow target: hard copy at k = 0 and every `slow_target_update` updates after (Q17).
         if self.updates.is_multiple_of(b.slow_target_update.max(1)) {
             self.store.copy_prefix("critic.", "critic_slow.")?;
         }
         self.updates += 1;
         Ok(m)
+    }
+
+    /// Imagination from `start` with the frozen world model, the reward head (normalised) and
+    /// the slow critic, then the actor and critic losses (seed-code §6.2-6.5). Updates the
+    /// reward normaliser's magnitude.
+    pub fn ac_losses(
+        &mut self,
+        start: &State,
+        noise: &mut dyn Noise,
+    ) -> Result<(Tensor, Tensor, AcLosses, Imagined)> {
+        let b = &self.cfg.behavior;
+        let imag = imagine(&self.wm_frozen, &self.actor, start, b.imag_horizon, noise)?;
+        let reward = self.wm_frozen.reward_mean(&imag.feat)?; // (H+1, N)
+        let reward = self.reward_norm.apply(&reward)?;
+        let slow_value = self.slow_critic.forward(&imag.feat)?.squeeze(2)?;
+        let (actor_loss, critic_loss, ac) =
+            ac_losses(&self.critic, &imag, &reward, &slow_value, b)?;
+        Ok((actor_loss, critic_loss, ac, imag))
     }
 
     pub fn initial_act_state(&self) -> Result<ActState> {
