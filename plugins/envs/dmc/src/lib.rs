@@ -1,0 +1,27 @@
+//! # reverie-env-dmc
+//!
+//! The URLB walker and quadruped tasks (`walker_{stand,walk,run,flip}`,
+//! `quadruped_{stand,walk,run,jump}`) on MuJoCo 3.17.0 through mujoco-rs, as a reverie env plugin.
+//! Semantics follow dm_control 1.0.50 + URLB (shared reference `urlb-tasks.md`): legacy stepping,
+//! resets with actuation disabled, quadruped `make_model` edits and height search, URLB's action
+//! rescaling, `rewards.tolerance`, action repeat summing rewards, 1000 control steps per episode
+//! with no terminal states, pixels from MuJoCo's own renderer (headless EGL).
+//!
+//! Layout: [`tolerance`], [`rng`], [`tasks`] and [`physics`] hold the logic; [`env::DmcEnv`] is
+//! the env as plain Rust; `abi` is the thin layer over `reverie_sdk::Env`.
+
+mod abi;
+pub mod env;
+pub mod error;
+mod libm;
+pub mod physics;
+#[cfg(feature = "render")]
+pub mod render;
+pub mod rng;
+pub mod tasks;
+pub mod tolerance;
+
+pub use abi::{rv_plugin_entry, DmcPlugin};
+pub use env::{DmcConfig, DmcEnv, ObsOut, RenderMode, StepOutcome};
+pub use error::DmcError;
+pub use tasks::{Domain, Task};

@@ -1,0 +1,33 @@
+//! The C library's inverse hyperbolic functions. NumPy's `arcsinh`/`arccosh`/`arctanh` call these,
+//! while Rust's `f64::asinh` etc. are computed differently (a few ulps apart); calling the same
+//! libm keeps observations and rewards bit-identical to dm_control's.
+
+mod sys {
+    unsafe extern "C" {
+        pub safe fn asinh(x: f64) -> f64;
+        pub safe fn acosh(x: f64) -> f64;
+        pub safe fn atanh(x: f64) -> f64;
+    }
+}
+
+pub fn asinh(x: f64) -> f64 {
+    sys::asinh(x)
+}
+pub fn acosh(x: f64) -> f64 {
+    sys::acosh(x)
+}
+pub fn atanh(x: f64) -> f64 {
+    sys::atanh(x)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn close_to_std() {
+        for x in [-3.0, -0.5, 0.0, 0.25, 2.0, 1e3] {
+            assert!((super::asinh(x) - f64::asinh(x)).abs() <= 1e-14 * x.abs().max(1.0));
+        }
+        assert!((super::acosh(10.0) - f64::acosh(10.0)).abs() < 1e-14);
+        assert!((super::atanh(0.3) - f64::atanh(0.3)).abs() < 1e-15);
+    }
+}

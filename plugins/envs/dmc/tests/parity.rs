@@ -1,0 +1,157 @@
+//! Parity with dm_control 1.0.50 (+ URLB's task code and wrappers), against the fixture that
+//! `scripts/record_dmc_fixture.py` recorded with the same libmujoco 3.17.0.
+//!
+//! Tolerances (documented in plugins/envs/dmc/README.md):
+//! - seeded initial states: bitwise (the NumPy RandomState port and dm_control's reset logic);
+//! - controls after action rescaling: bitwise;
+//! - state observations and summed rewards over 40 agent steps: |Δ| ≤ 1e-9 · max(1, |x|)
+//!   (in practice they are bitwise equal: the same libmujoco, the same operation order, the
+//!   same libm for asinh/acosh/atanh).
+
+mod common;
+
+use reverie_env_dmc::{DmcConfig, DmcEnv, ObsOut, Task};
+
+const TOL: f64 = 1e-9;
+
+fn state_env(task: &str, seed: u64) -> DmcEnv {
+    DmcEnv::new(DmcConfig {
+        task: task.into(),
+        seed,
+        image_size: 0,
+        state: true,
+        ..DmcConfig::default()
+    })
+    .unwrap()
+}
+
+#[test]
+fn seeded_resets_equal_dm_control() {
+    for task in Task::ALL {
+        let fx = common::load(task.name());
+        let mut env = state_env(task.name(), fx.seed);
+        for (ep, want) in fx.seeded_inits.iter().enumerate() {
+            env.reset(ObsOut::default()).unwrap();
+            let d = env.physics().data();
+            assert_eq!(
+                d.qpos(),
+                &want.qpos[..],
+                "{} episode {ep}: qpos",
+                task.name()
+            );
+            assert_eq!(
+                d.qvel(),
+                &want.qvel[..],
+                "{} episode {ep}: qvel",
+                task.name()
+            );
+        }
+    }
+}
+
+#[test]
+fn replayed_actions_match_dm_control() {
+    for task in Task::ALL {
+        let fx = common::load(task.name());
+        assert_eq!(fx.action_repeat, 2);
+        let mut env = state_env(task.name(), fx.seed);
+        env.reset_to_state(&fx.init.qpos, &fx.init.qvel, ObsOut::default())
+            .unwrap();
+        let e0 = common::max_rel_err(env.state_f64(), &fx.obs0);
+        assert!(
+            e0 <= TOL,
+            "{}: first observation off by {e0:e}",
+            task.name()
+        );
+        let mut worst: f64 = 0.0;
+        for (t, a) in fx.actions.iter().enumerate() {
+            let out = env.step(a, ObsOut::default()).unwrap();
+            assert_eq!(
+                env.ctrl(),
+                &fx.ctrl[t][..],
+                "{} step {t}: ctrl",
+                task.name()
+            );
+            let re = (out.reward - fx.rewards[t]).abs() / fx.rewards[t].abs().max(1.0);
+            assert!(
+                re <= TOL,
+                "{} step {t}: reward {} vs dm_control {}",
+                task.name(),
+                out.reward,
+                fx.rewards[t]
+            );
+            let oe = common::max_rel_err(env.state_f64(), &fx.obs[t]);
+            assert!(
+                oe <= TOL,
+                "{} step {t}: observation off by {oe:e}",
+                task.name()
+            );
+            assert!(!out.is_last);
+            assert_eq!(out.discount, 1.0);
+            worst = worst.max(re).max(oe);
+        }
+        eprintln!("{}: worst relative error {worst:e}", task.name());
+    }
+}
+
+#[cfg(feature = "render")]
+#[test]
+fn frames_match_dm_control() {
+    for task in Task::ALL {
+        let fx = common::load(task.name());
+        let mut env = DmcEnv::new(DmcConfig {
+            task: task.name().into(),
+            seed: fx.seed,
+            image_size: fx.size,
+            state: false,
+            ..DmcConfig::default()
+        })
+        .unwrap();
+        let n = (fx.size * fx.size * 3) as usize;
+        let mut px = vec![0u8; n];
+        env.reset_to_state(
+            &fx.init.qpos,
+            &fx.init.qvel,
+            ObsOut {
+                pixels: Some(&mut px),
+                state: None,
+            },
+        )
+        .unwrap();
+        let (w, h, want) = common::read_png(&fx.frames.first);
+        assert_eq!((w, h), (fx.size, fx.size));
+        let (mad, psnr, frac) = common::frame_diff(&px, &want);
+        eprintln!(
+            "{} first frame: mean |d| {mad:.4}, PSNR {psnr:.1} dB, {:.2}% values differ",
+            task.name(),
+            frac * 100.0
+        );
+        assert!(
+            mad < 1.0 && psnr > 35.0,
+            "{}: first frame differs",
+            task.name()
+        );
+        for a in &fx.actions {
+            env.step(
+                a,
+                ObsOut {
+                    pixels: Some(&mut px),
+                    state: None,
+                },
+            )
+            .unwrap();
+        }
+        let (_, _, want) = common::read_png(&fx.frames.last);
+        let (mad, psnr, frac) = common::frame_diff(&px, &want);
+        eprintln!(
+            "{} last frame: mean |d| {mad:.4}, PSNR {psnr:.1} dB, {:.2}% values differ",
+            task.name(),
+            frac * 100.0
+        );
+        assert!(
+            mad < 1.0 && psnr > 35.0,
+            "{}: last frame differs",
+            task.name()
+        );
+    }
+}
