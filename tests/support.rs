@@ -1,1 +1,72 @@
-//! Helpers shared by the integration tests.
+//! Helpers shared by the integration tests: paths, and compiling C plugins with the system
+//! compiler (`$CC`, default `cc`) against `sdk/include/reverie.h` only.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The workspace root.
+pub fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ is inside the workspace")
+        .to_path_buf()
+}
+
+/// The folder with the workspace's built libraries (`target/<profile>/`).
+pub fn build_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let dir = exe.parent().expect("test binary folder");
+    if dir.ends_with("deps") {
+        dir.parent().expect("target/<profile>").to_path_buf()
+    } else {
+        dir.to_path_buf()
+    }
+}
+
+/// A built workspace library, e.g. `built_library("reverie_test_faulty")`.
+pub fn built_library(crate_name: &str) -> PathBuf {
+    let p = build_dir().join(format!("lib{crate_name}.so"));
+    assert!(
+        p.exists(),
+        "{} is missing: run `cargo build --workspace` before the tests",
+        p.display()
+    );
+    p
+}
+
+/// Compiles `src` (relative to the workspace) into the shared library `out`, with `-D` defines.
+pub fn compile_c(src: &str, out: &Path, defines: &[&str]) -> PathBuf {
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let mut cmd = Command::new(&cc);
+    cmd.args([
+        "-shared", "-fPIC", "-O1", "-std=c11", "-Wall", "-Wextra", "-Werror", "-I",
+    ])
+    .arg(workspace().join("sdk/include"))
+    .arg(workspace().join(src))
+    .arg("-o")
+    .arg(out)
+    .arg("-lm");
+    for d in defines {
+        cmd.arg(format!("-D{d}"));
+    }
+    let status = cmd
+        .status()
+        .unwrap_or_else(|e| panic!("cannot run `{cc}`: {e}"));
+    assert!(status.success(), "{cc} failed on {src}");
+    out.to_path_buf()
+}
+
+/// Compiles a C example plugin into `dir` as `lib<stem>.so` with its manifest beside it.
+pub fn install_c_example(stem: &str, dir: &Path) -> PathBuf {
+    let lib = compile_c(
+        &format!("examples/c/{stem}.c"),
+        &dir.join(format!("lib{stem}.so")),
+        &[],
+    );
+    std::fs::copy(
+        workspace().join(format!("examples/c/{stem}.plugin.toml")),
+        dir.join(format!("lib{stem}.plugin.toml")),
+    )
+    .expect("copy the manifest");
+    lib
+}

@@ -176,8 +176,8 @@ pub struct RvHost {
         Option<unsafe extern "C" fn(host_data: *mut c_void, level: u32, message: *const c_char)>,
 }
 
-/// An opaque plugin instance, created and destroyed by the plugin's vtable.
-#[repr(C)]
+/// An opaque plugin instance, created and destroyed by the plugin's vtable. (Not `repr(C)`, so
+/// the header declares it as an incomplete type.)
 pub struct RvInstance {
     _private: [u8; 0],
 }

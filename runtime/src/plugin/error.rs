@@ -67,7 +67,7 @@ pub enum PluginError {
         searched: String,
     },
     /// The plugin is of another kind than the caller asked for.
-    #[error("`{id}` is a {actual} plugin, not a {expected}")]
+    #[error("`{id}` is {} plugin, not {}", actual.with_article(), expected.with_article())]
     WrongKind {
         /// The id.
         id: String,

@@ -54,6 +54,17 @@ impl Kind {
     }
 }
 
+impl Kind {
+    /// The kind with its indefinite article ("an explorer", "a planner", "an env").
+    pub fn with_article(self) -> &'static str {
+        match self {
+            Kind::Explorer => "an explorer",
+            Kind::Planner => "a planner",
+            Kind::Env => "an env",
+        }
+    }
+}
+
 impl fmt::Display for Kind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(match self {

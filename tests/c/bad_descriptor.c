@@ -1,0 +1,47 @@
+/* Descriptors with one defect each, chosen by -DDEFECT=n at compile time. */
+#include <stddef.h>
+#include "reverie.h"
+
+static rv_status create(const rv_host_t *h, const char *c, const rv_explorer_dims_t *d, rv_instance_t **o,
+                        char *e, size_t n) {
+  (void)h; (void)c; (void)d; (void)o; (void)e; (void)n;
+  return RV_ERR_INTERNAL;
+}
+static void destroy(rv_instance_t *i) { (void)i; }
+static const char *last_error(const rv_instance_t *i) { (void)i; return ""; }
+static rv_status train(rv_instance_t *i, const rv_tensor_list_t *in, rv_metrics_t *m) {
+  (void)i; (void)in; (void)m;
+  return RV_OK;
+}
+
+static const rv_explorer_vtable_t VTABLE = {
+    .struct_size = sizeof(rv_explorer_vtable_t), .create = create, .destroy = destroy,
+    .last_error = last_error, .train = train,
+};
+
+#if DEFECT == 1 /* an unknown kind */
+#define KIND 7
+#else
+#define KIND RV_KIND_EXPLORER
+#endif
+#if DEFECT == 2 /* claims a reward function it does not have */
+#define FLAGS RV_CAP_REWARD
+#else
+#define FLAGS 0
+#endif
+
+static const rv_descriptor_t DESCRIPTORS[] = {{
+    .struct_size = sizeof(rv_descriptor_t), .kind = KIND, .flags = FLAGS,
+    .id = "org.reverie.test.bad", .version = "0.1.0", .name = "bad", .description = "defective",
+    .vtable = &VTABLE,
+}};
+
+static const rv_plugin_entry_t ENTRY = {
+    .struct_size = sizeof(rv_plugin_entry_t), .abi_version = RV_ABI_VERSION, .sdk_version = "test",
+    .plugin_count = 1, .plugins = DESCRIPTORS,
+};
+
+RV_EXPORT const rv_plugin_entry_t *rv_plugin_entry(uint32_t host_abi_version, uint32_t *plugin_abi_version) {
+  if (plugin_abi_version) *plugin_abi_version = RV_ABI_VERSION;
+  return host_abi_version == RV_ABI_VERSION ? &ENTRY : NULL;
+}
