@@ -173,6 +173,26 @@ def record(task, seed, steps, repeat, out_dir, size, episodes):
     print(f"{task}: {steps} agent steps, return {sum(rews):.6f}, obs dim {len(obs0)}")
 
 
+def record_tolerance(out_dir):
+    """dm_control's rewards.tolerance at full precision: every sigmoid, several margins/values."""
+    sigmoids = ["gaussian", "hyperbolic", "long_tail", "reciprocal", "cosine", "linear", "quadratic",
+                "tanh_squared"]
+    xs = [-3.0, -1.0, -0.3, 0.0, 0.2, 0.5, 0.999, 1.0, 1.25, 1.7, 2.0, 2.5, 4.0, 9.0]
+    cases = []
+    for sig in sigmoids:
+        values = [0.1, 0.5, 0.9] + ([0.0] if sig in ("cosine", "linear", "quadratic") else [])
+        for v in values:
+            for bounds, margin in [((0.0, 0.0), 1.0), ((0.5, 1.0), 0.7), ((1.0, float("inf")), 2.0)]:
+                for x in xs:
+                    y = rewards.tolerance(x, bounds=bounds, margin=margin, sigmoid=sig, value_at_margin=v)
+                    cases.append([sig, v, bounds[0], "inf" if bounds[1] == float("inf") else bounds[1],
+                                  margin, x, float(y)])
+    with open(os.path.join(out_dir, "tolerance.json"), "w") as f:
+        json.dump(cases, f, separators=(",", ":"))
+        f.write("\n")
+    print(f"tolerance: {len(cases)} cases")
+
+
 def main():
     here = os.path.dirname(os.path.abspath(__file__))
     default_out = os.path.join(here, "..", "plugins", "envs", "dmc", "tests", "fixtures")
@@ -186,6 +206,7 @@ def main():
     p.add_argument("--tasks", nargs="*", default=TASKS)
     args = p.parse_args()
     os.makedirs(args.out, exist_ok=True)
+    record_tolerance(args.out)
     for t in args.tasks:
         record(t, args.seed + TASKS.index(t) if t in TASKS else args.seed, args.steps, args.repeat, args.out, args.size, args.episodes)
 

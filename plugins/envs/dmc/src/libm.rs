@@ -1,6 +1,7 @@
-//! The C library's inverse hyperbolic functions. NumPy's `arcsinh`/`arccosh`/`arctanh` call these,
-//! while Rust's `f64::asinh` etc. are computed differently (a few ulps apart); calling the same
-//! libm keeps observations and rewards bit-identical to dm_control's.
+//! The C library's inverse hyperbolic functions. NumPy's `arcsinh`/`arccosh`/`arctanh` call these
+//! on CPUs without AVX-512 (with it, NumPy uses its own SIMD code, a few ulps away), while Rust's
+//! `f64::asinh` etc. are computed by other formulas; calling libm keeps observations and rewards
+//! as close to dm_control's as the platform allows (tests: within 1e-14, mostly bitwise).
 
 mod sys {
     unsafe extern "C" {

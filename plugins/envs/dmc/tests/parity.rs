@@ -4,9 +4,13 @@
 //! Tolerances (documented in plugins/envs/dmc/README.md):
 //! - seeded initial states: bitwise (the NumPy RandomState port and dm_control's reset logic);
 //! - controls after action rescaling: bitwise;
-//! - state observations and summed rewards over 40 agent steps: |Δ| ≤ 1e-9 · max(1, |x|)
-//!   (in practice they are bitwise equal: the same libmujoco, the same operation order, the
-//!   same libm for asinh/acosh/atanh).
+//! - state observations and summed rewards over 40 agent steps: |Δ| ≤ 1e-9 · max(1, |x|).
+//!   The observation entries that are raw MuJoCo state (all of walker's; quadruped's joint
+//!   positions/velocities, activations, velocimeter, upright and IMU) must be bitwise equal:
+//!   the trajectories are identical (the same libmujoco, the same stepping). Measured otherwise:
+//!   the worst observation/reward difference is 2.2e-16 relative, from NumPy's SIMD `arcsinh`/
+//!   `exp` on AVX-512 versus glibc's;
+//! - frames (64×64, default look): mean |Δ| < 1 and PSNR > 35 dB; measured byte-identical.
 
 mod common;
 
@@ -80,7 +84,17 @@ fn replayed_actions_match_dm_control() {
                 out.reward,
                 fx.rewards[t]
             );
-            let oe = common::max_rel_err(env.state_f64(), &fx.obs[t]);
+            let obs = env.state_f64();
+            // Raw copies of MuJoCo state (walker: all 24; quadruped: all but the 24 arcsinh'd
+            // force/torque values) must be bitwise equal: the trajectories are identical.
+            let raw = if obs.len() == 24 { 24 } else { 54 };
+            assert_eq!(
+                &obs[..raw],
+                &fx.obs[t][..raw],
+                "{} step {t}: raw state",
+                task.name()
+            );
+            let oe = common::max_rel_err(obs, &fx.obs[t]);
             assert!(
                 oe <= TOL,
                 "{} step {t}: observation off by {oe:e}",
