@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# The test command (README, .ci/run): set-up, formatting, lints, a build of every crate and
+# plugin, then every test. Run from anywhere; takes about 10-20 minutes from a cold target/.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$root"
+
+bash scripts/setup.sh
+cargo fmt --all -- --check
+cargo clippy --workspace --all-targets -- -D warnings
+# Plugin libraries (cdylibs) must exist before the integration tests load them.
+cargo build --workspace
+cargo test --workspace
