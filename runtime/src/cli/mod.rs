@@ -2,6 +2,7 @@
 
 mod env;
 mod plugins;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -26,6 +27,10 @@ enum Command {
     /// Run environments.
     #[command(subcommand)]
     Env(env::EnvCommand),
+    /// Train Dreamer on an env's task reward (supervised baseline / oracle).
+    Train(train::TrainArgs),
+    /// Draw a run's learning curves to PNG.
+    Plot(train::PlotArgs),
 }
 
 impl Cli {
@@ -43,6 +48,8 @@ pub fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Plugins(c) => plugins::run(&cli, c),
         Command::Env(c) => env::run(&cli, c),
+        Command::Train(a) => train::run(&cli, a),
+        Command::Plot(a) => train::plot(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

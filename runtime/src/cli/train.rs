@@ -1,0 +1,172 @@
+//! `reverie train` and `reverie plot`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+
+use super::Cli;
+use crate::train::metrics::read_series;
+use crate::train::report::{plot_panels, smooth, Series};
+use crate::train::{Config, RunOptions, Trainer};
+
+#[derive(Args, Debug)]
+pub(super) struct TrainArgs {
+    /// A preset from configs/ (urlb-pixels, cpu, cpu-state, tiny).
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    /// A config TOML file instead of a preset.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// The env: a plugin id or a short name (pointmass, dmc:walker_stand).
+    #[arg(long)]
+    env: Option<String>,
+    /// Observation the model sees: pixels or state.
+    #[arg(long)]
+    obs: Option<String>,
+    /// Run folder (replay, checkpoints, metrics). Default: runs/<preset>-<env>-s<seed>.
+    #[arg(long, value_name = "DIR")]
+    run: Option<PathBuf>,
+    /// Seed of everything random in the run.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Env frames to train for (overrides the preset; with --resume, extends the run).
+    #[arg(long)]
+    frames: Option<u64>,
+    /// Continue the run in --run from its latest checkpoint (its stored config is used).
+    #[arg(long)]
+    resume: bool,
+    /// No progress line on stderr.
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
+    let mut cfg = match &a.config {
+        Some(p) => Config::from_toml(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )?,
+        None => Config::preset(&a.preset)?,
+    };
+    if let Some(e) = &a.env {
+        cfg.env.id = e.clone();
+    }
+    if let Some(o) = &a.obs {
+        cfg.env.obs = match o.as_str() {
+            "pixels" => crate::train::config::ObsKind::Pixels,
+            "state" => crate::train::config::ObsKind::State,
+            _ => bail!("--obs must be pixels or state"),
+        };
+    }
+    if let Some(s) = a.seed {
+        cfg.train.seed = s;
+    }
+    let dir = a.run.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!(
+            "{}-{}-s{}",
+            a.preset,
+            cfg.env.id.replace([':', '/', '.'], "_"),
+            cfg.train.seed
+        ))
+    });
+    if a.resume {
+        cfg = Trainer::checkpoint_config(&dir)?;
+    } else if Trainer::has_checkpoint(&dir) {
+        bail!(
+            "{} already holds a run; pass --resume to continue it or choose another --run",
+            dir.display()
+        );
+    }
+    if let Some(f) = a.frames {
+        cfg.train.num_train_frames = f;
+    }
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("config.resolved.toml"), toml::to_string(&cfg)?)?;
+    let registry = cli.registry()?;
+    let opts = RunOptions {
+        dir: dir.clone(),
+        progress: !a.quiet,
+    };
+    let mut t = Trainer::new(cfg, registry, &opts)?;
+    if a.resume {
+        t.resume()?;
+        eprintln!(
+            "resumed {} at {} agent steps, {} episodes, {} updates",
+            dir.display(),
+            t.st.step,
+            t.st.episodes,
+            t.agent.updates
+        );
+    } else {
+        eprintln!(
+            "training {} parameters into {}",
+            t.agent.store.num_params(),
+            dir.display()
+        );
+    }
+    t.run()?;
+    eprintln!(
+        "done: {} episodes, {} updates, last return {:.1}, last eval {}",
+        t.st.episodes,
+        t.agent.updates,
+        t.st.last_return.unwrap_or(f64::NAN),
+        t.st.last_eval.map_or("-".into(), |v| format!("{v:.1}"))
+    );
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub(super) struct PlotArgs {
+    /// Run folder with metrics.jsonl.
+    run: PathBuf,
+    /// Output PNG (default <run>/curves.png).
+    #[arg(short, long)]
+    out: Option<PathBuf>,
+}
+
+pub(super) fn plot(a: &PlotArgs) -> Result<()> {
+    let m = a.run.join("metrics.jsonl");
+    let ep = read_series(&m, "episode", "frame", "return")?;
+    let ev = read_series(&m, "eval", "frame", "return")?;
+    let mut panels = vec![(
+        "return".to_string(),
+        vec![
+            Series {
+                label: "eval (actor mean)".into(),
+                points: ev,
+            },
+            Series {
+                label: "train episodes (moving avg 10)".into(),
+                points: smooth(&ep, 10),
+            },
+        ],
+    )];
+    let losses: Vec<Series> = ["obs_loss", "reward_loss", "kl_loss"]
+        .iter()
+        .map(|k| -> Result<Series> {
+            Ok(Series {
+                label: k.to_string(),
+                points: read_series(&m, "train", "frame", k)?,
+            })
+        })
+        .collect::<Result<_>>()?;
+    panels.push(("world-model losses".into(), losses));
+    let ac: Vec<Series> = ["imag_return", "critic_loss"]
+        .iter()
+        .map(|k| -> Result<Series> {
+            Ok(Series {
+                label: k.to_string(),
+                points: read_series(&m, "train", "frame", k)?,
+            })
+        })
+        .collect::<Result<_>>()?;
+    panels.push(("actor-critic".into(), ac));
+    let out = a.out.clone().unwrap_or_else(|| a.run.join("curves.png"));
+    let title = a
+        .run
+        .file_name()
+        .map_or("run".into(), |s| s.to_string_lossy().to_string());
+    plot_panels(&out, &title, &panels)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}

@@ -1,0 +1,470 @@
+//! Disk-backed episode replay (seed-code §3) with bounded memory.
+//!
+//! Every completed episode is written to its own file in the replay folder, atomically (temp
+//! file, fsync, rename, fsync of the folder), so a crash at any moment leaves only whole
+//! episodes; leftover temp files are removed on open. Files are raw little-endian arrays at
+//! fixed offsets, and sampling reads exactly the byte ranges of each 50-step window with
+//! positioned reads (`pread`), so the process keeps only an index of episodes in memory: a
+//! 1M-step pixel replay (12 GB of frames) costs a few MB of RAM plus whatever page cache the OS
+//! chooses to keep.
+//!
+//! Alignment (DreamerV2): entry t holds o_t, the action a_t that led to o_t (zeros at t = 0),
+//! the reward r_t received on entering o_t (0 at t = 0) and the discount. Sampling: an episode
+//! uniformly over episodes, a start uniformly in [0, entries − length], `is_first` only at the
+//! window's first step; episodes with fewer than `minlen` steps are not sampled.
+
+use std::collections::VecDeque;
+use std::fs::{self, File};
+use std::io::Write;
+#[cfg(unix)]
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use reverie_nn::Rng;
+
+const MAGIC: &[u8; 8] = b"RVREPLY1";
+const HEADER: usize = 8 + 4 * 6;
+
+/// What one replay entry holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ReplaySpec {
+    /// H, W, C of u8 frames (0s without pixels).
+    pub pixels: (usize, usize, usize),
+    pub state_dim: usize,
+    pub action_dim: usize,
+}
+
+impl ReplaySpec {
+    pub fn pixel_len(&self) -> usize {
+        self.pixels.0 * self.pixels.1 * self.pixels.2
+    }
+}
+
+/// An episode being collected (entries, not transitions: `len()` = steps + 1).
+#[derive(Clone, Debug, Default)]
+pub struct Episode {
+    pub pixels: Vec<u8>,
+    pub state: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub discount: Vec<f32>,
+}
+
+impl Episode {
+    pub fn len(&self) -> usize {
+        self.reward.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.reward.is_empty()
+    }
+    /// Appends one entry.
+    pub fn push(
+        &mut self,
+        pixels: &[u8],
+        state: &[f32],
+        action: &[f32],
+        reward: f32,
+        discount: f32,
+    ) {
+        self.pixels.extend_from_slice(pixels);
+        self.state.extend_from_slice(state);
+        self.action.extend_from_slice(action);
+        self.reward.push(reward);
+        self.discount.push(discount);
+    }
+    pub fn clear(&mut self) {
+        *self = Episode::default();
+    }
+}
+
+#[derive(Clone, Debug)]
+struct EpisodeFile {
+    id: u64,
+    entries: usize,
+    path: PathBuf,
+}
+
+/// A sampled batch in host memory, batch-major (B, T, ...). Pixels stay u8 HWC.
+#[derive(Clone, Debug)]
+pub struct RawBatch {
+    pub batch: usize,
+    pub length: usize,
+    pub pixels: Vec<u8>,
+    pub state: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub discount: Vec<f32>,
+    pub is_first: Vec<f32>,
+}
+
+pub struct Replay {
+    dir: PathBuf,
+    spec: ReplaySpec,
+    capacity: usize,
+    minlen: usize,
+    episodes: VecDeque<EpisodeFile>,
+    steps: usize,
+    next_id: u64,
+}
+
+fn offsets(spec: &ReplaySpec, n: usize) -> [usize; 5] {
+    let px = HEADER;
+    let st = px + n * spec.pixel_len();
+    let ac = st + 4 * n * spec.state_dim;
+    let rw = ac + 4 * n * spec.action_dim;
+    let dc = rw + 4 * n;
+    [px, st, ac, rw, dc]
+}
+
+fn f32_bytes(v: &[f32]) -> impl Iterator<Item = u8> + '_ {
+    v.iter().flat_map(|x| x.to_le_bytes())
+}
+
+fn read_f32s(f: &File, off: usize, n: usize, out: &mut Vec<f32>) -> Result<()> {
+    let mut buf = vec![0u8; 4 * n];
+    f.read_exact_at(&mut buf, off as u64)?;
+    out.extend(
+        buf.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+    );
+    Ok(())
+}
+
+/// Writes `bytes` to `path` atomically: temp file in the same folder, fsync, rename, fsync dir.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().context("path has no parent")?;
+    let name = path.file_name().context("path has no file name")?;
+    let tmp = dir.join(format!(".{}.tmp", name.to_string_lossy()));
+    {
+        let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    if let Ok(d) = File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+impl Replay {
+    /// Opens (or creates) the replay in `dir`, indexing the episodes already there.
+    pub fn open(dir: &Path, spec: ReplaySpec, capacity: usize, minlen: usize) -> Result<Self> {
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let mut found = Vec::new();
+        for e in fs::read_dir(dir)? {
+            let e = e?;
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.starts_with('.') && name.ends_with(".tmp") {
+                fs::remove_file(e.path())?; // an episode whose write a crash interrupted
+                continue;
+            }
+            let Some(rest) = name
+                .strip_prefix("ep_")
+                .and_then(|r| r.strip_suffix(".bin"))
+            else {
+                continue;
+            };
+            let id: u64 = rest
+                .parse()
+                .with_context(|| format!("bad replay file {name}"))?;
+            let entries = Self::check_header(&e.path(), &spec)?;
+            found.push(EpisodeFile {
+                id,
+                entries,
+                path: e.path(),
+            });
+        }
+        found.sort_by_key(|e| e.id);
+        let next_id = found.last().map_or(0, |e| e.id + 1);
+        let mut r = Replay {
+            dir: dir.to_path_buf(),
+            spec,
+            capacity,
+            minlen,
+            episodes: VecDeque::new(),
+            steps: 0,
+            next_id,
+        };
+        for e in found {
+            r.steps += e.entries - 1;
+            r.episodes.push_back(e);
+        }
+        r.evict()?;
+        Ok(r)
+    }
+
+    fn check_header(path: &Path, spec: &ReplaySpec) -> Result<usize> {
+        let f = File::open(path)?;
+        let mut h = [0u8; HEADER];
+        f.read_exact_at(&mut h, 0)
+            .with_context(|| format!("reading {}", path.display()))?;
+        if &h[..8] != MAGIC {
+            bail!("{}: not a reverie replay episode", path.display());
+        }
+        let w =
+            |i: usize| u32::from_le_bytes(h[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize;
+        let got = ReplaySpec {
+            pixels: (w(1), w(2), w(3)),
+            state_dim: w(4),
+            action_dim: w(5),
+        };
+        if got != *spec {
+            bail!(
+                "{}: episode spec {:?} differs from the run's {:?}",
+                path.display(),
+                got,
+                spec
+            );
+        }
+        let n = w(0);
+        let want = offsets(spec, n)[4] + 4 * n;
+        let len = f.metadata()?.len() as usize;
+        if len != want {
+            bail!("{}: {len} bytes, {want} expected", path.display());
+        }
+        Ok(n)
+    }
+
+    pub fn spec(&self) -> &ReplaySpec {
+        &self.spec
+    }
+    pub fn num_episodes(&self) -> usize {
+        self.episodes.len()
+    }
+    /// Agent steps stored (entries − 1 per episode).
+    pub fn num_steps(&self) -> usize {
+        self.steps
+    }
+    /// The id the next stored episode gets (the replay position, for checkpoints).
+    pub fn next_id(&self) -> u64 {
+        self.next_id
+    }
+    fn sampleable(&self) -> impl Iterator<Item = &EpisodeFile> {
+        let m = self.minlen;
+        self.episodes.iter().filter(move |e| e.entries > m)
+    }
+    /// Whether `length`-step windows can be sampled.
+    pub fn can_sample(&self, length: usize) -> bool {
+        self.sampleable().any(|e| e.entries >= length)
+    }
+
+    /// Stores a completed episode durably (atomic write) and evicts the oldest beyond capacity.
+    pub fn add_episode(&mut self, ep: &Episode) -> Result<()> {
+        let n = ep.len();
+        let s = &self.spec;
+        if ep.pixels.len() != n * s.pixel_len()
+            || ep.state.len() != n * s.state_dim
+            || ep.action.len() != n * s.action_dim
+            || ep.discount.len() != n
+        {
+            bail!("episode arrays do not match the replay spec");
+        }
+        let mut bytes = Vec::with_capacity(offsets(s, n)[4] + 4 * n);
+        bytes.extend_from_slice(MAGIC);
+        for v in [
+            n,
+            s.pixels.0,
+            s.pixels.1,
+            s.pixels.2,
+            s.state_dim,
+            s.action_dim,
+        ] {
+            bytes.extend_from_slice(&(v as u32).to_le_bytes());
+        }
+        bytes.extend_from_slice(&ep.pixels);
+        bytes.extend(f32_bytes(&ep.state));
+        bytes.extend(f32_bytes(&ep.action));
+        bytes.extend(f32_bytes(&ep.reward));
+        bytes.extend(f32_bytes(&ep.discount));
+        let id = self.next_id;
+        let path = self.dir.join(format!("ep_{id:08}.bin"));
+        atomic_write(&path, &bytes)?;
+        self.next_id += 1;
+        self.steps += n.saturating_sub(1);
+        self.episodes.push_back(EpisodeFile {
+            id,
+            entries: n,
+            path,
+        });
+        self.evict()
+    }
+
+    fn evict(&mut self) -> Result<()> {
+        while self.steps > self.capacity && self.episodes.len() > 1 {
+            let e = self.episodes.pop_front().unwrap();
+            self.steps -= e.entries - 1;
+            fs::remove_file(&e.path).with_context(|| format!("evicting {}", e.path.display()))?;
+        }
+        Ok(())
+    }
+
+    /// Deletes episodes with id >= `next_id` (stored after the checkpoint being resumed).
+    pub fn truncate_to(&mut self, next_id: u64) -> Result<()> {
+        while self.episodes.back().is_some_and(|e| e.id >= next_id) {
+            let e = self.episodes.pop_back().unwrap();
+            self.steps -= e.entries - 1;
+            fs::remove_file(&e.path)?;
+        }
+        self.next_id = next_id;
+        Ok(())
+    }
+
+    /// Samples `batch` windows of `length` entries (uniform episode, uniform start).
+    pub fn sample(&self, rng: &mut Rng, batch: usize, length: usize) -> Result<RawBatch> {
+        let eps: Vec<&EpisodeFile> = self.sampleable().filter(|e| e.entries >= length).collect();
+        if eps.is_empty() {
+            bail!("no episode with {length} entries to sample from");
+        }
+        let s = self.spec;
+        let mut out = RawBatch {
+            batch,
+            length,
+            pixels: Vec::with_capacity(batch * length * s.pixel_len()),
+            state: Vec::with_capacity(batch * length * s.state_dim),
+            action: Vec::with_capacity(batch * length * s.action_dim),
+            reward: Vec::with_capacity(batch * length),
+            discount: Vec::with_capacity(batch * length),
+            is_first: Vec::with_capacity(batch * length),
+        };
+        for _ in 0..batch {
+            let e = eps[rng.below(eps.len() as u64) as usize];
+            let start = rng.below((e.entries - length + 1) as u64) as usize;
+            let f = File::open(&e.path).with_context(|| format!("opening {}", e.path.display()))?;
+            let [px, st, ac, rw, dc] = offsets(&s, e.entries);
+            if s.pixel_len() > 0 {
+                let mut buf = vec![0u8; length * s.pixel_len()];
+                f.read_exact_at(&mut buf, (px + start * s.pixel_len()) as u64)?;
+                out.pixels.extend_from_slice(&buf);
+            }
+            read_f32s(
+                &f,
+                st + 4 * start * s.state_dim,
+                length * s.state_dim,
+                &mut out.state,
+            )?;
+            read_f32s(
+                &f,
+                ac + 4 * start * s.action_dim,
+                length * s.action_dim,
+                &mut out.action,
+            )?;
+            read_f32s(&f, rw + 4 * start, length, &mut out.reward)?;
+            read_f32s(&f, dc + 4 * start, length, &mut out.discount)?;
+            out.is_first.push(1.0);
+            out.is_first.extend(std::iter::repeat_n(0.0, length - 1));
+        }
+        Ok(out)
+    }
+
+    /// Reads a whole stored episode back (tests, open-loop reports).
+    pub fn read_episode(&self, index: usize) -> Result<Episode> {
+        let e = self.episodes.get(index).context("no such episode")?;
+        let s = self.spec;
+        let n = e.entries;
+        let f = File::open(&e.path)?;
+        let [px, st, ac, rw, dc] = offsets(&s, n);
+        let mut ep = Episode {
+            pixels: vec![0u8; n * s.pixel_len()],
+            ..Default::default()
+        };
+        f.read_exact_at(&mut ep.pixels, px as u64)?;
+        read_f32s(&f, st, n * s.state_dim, &mut ep.state)?;
+        read_f32s(&f, ac, n * s.action_dim, &mut ep.action)?;
+        read_f32s(&f, rw, n, &mut ep.reward)?;
+        read_f32s(&f, dc, n, &mut ep.discount)?;
+        Ok(ep)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> ReplaySpec {
+        ReplaySpec {
+            pixels: (2, 2, 3),
+            state_dim: 1,
+            action_dim: 2,
+        }
+    }
+
+    fn episode(id: f32, steps: usize) -> Episode {
+        let mut ep = Episode::default();
+        for t in 0..=steps {
+            let v = (t as u8).wrapping_add(id as u8);
+            ep.push(
+                &[v; 12],
+                &[id * 1000.0 + t as f32],
+                &[t as f32, -(t as f32)],
+                t as f32,
+                1.0,
+            );
+        }
+        ep
+    }
+
+    #[test]
+    fn episodes_persist_and_windows_are_aligned() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let mut r = Replay::open(dir.path(), spec(), 1000, 5)?;
+        r.add_episode(&episode(1.0, 10))?;
+        r.add_episode(&episode(2.0, 3))?; // shorter than minlen: stored, never sampled
+        assert_eq!(r.num_steps(), 13);
+        drop(r);
+        let r = Replay::open(dir.path(), spec(), 1000, 5)?;
+        assert_eq!((r.num_episodes(), r.next_id()), (2, 2));
+        let mut rng = Rng::new(0);
+        let b = r.sample(&mut rng, 8, 6)?;
+        for i in 0..8 {
+            let st = &b.state[i * 6..(i + 1) * 6];
+            assert!(
+                st[0] >= 1000.0 && st[0] < 1011.0,
+                "only episode 1 is long enough"
+            );
+            let t0 = st[0] - 1000.0;
+            for (k, s) in st.iter().enumerate() {
+                assert_eq!(*s, 1000.0 + t0 + k as f32);
+                assert_eq!(b.reward[i * 6 + k], t0 + k as f32);
+                assert_eq!(b.action[(i * 6 + k) * 2], t0 + k as f32);
+                assert_eq!(
+                    b.pixels[(i * 6 + k) * 12],
+                    (t0 as u8 + k as u8).wrapping_add(1)
+                );
+            }
+            assert_eq!(b.is_first[i * 6], 1.0);
+            assert!(b.is_first[i * 6 + 1..(i + 1) * 6].iter().all(|&x| x == 0.0));
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn capacity_evicts_whole_old_episodes_and_temp_files_are_cleaned() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        fs::write(dir.path().join(".ep_00000009.bin.tmp"), b"partial")?;
+        let mut r = Replay::open(dir.path(), spec(), 25, 1)?;
+        assert!(!dir.path().join(".ep_00000009.bin.tmp").exists());
+        for i in 0..4 {
+            r.add_episode(&episode(i as f32, 10))?;
+        }
+        assert_eq!((r.num_episodes(), r.num_steps()), (2, 20));
+        assert!(!dir.path().join("ep_00000000.bin").exists());
+        assert_eq!(r.read_episode(0)?.state[0], 2000.0);
+        Ok(())
+    }
+
+    #[test]
+    fn corrupt_files_are_reported() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let mut r = Replay::open(dir.path(), spec(), 100, 1)?;
+        r.add_episode(&episode(0.0, 4))?;
+        let p = dir.path().join("ep_00000000.bin");
+        let mut bytes = fs::read(&p)?;
+        bytes.truncate(bytes.len() - 3);
+        fs::write(&p, bytes)?;
+        let e = Replay::open(dir.path(), spec(), 100, 1).err().unwrap();
+        assert!(format!("{e:#}").contains("bytes"), "{e:#}");
+        Ok(())
+    }
+}

@@ -1,0 +1,200 @@
+//! The run configuration: agent (model + behaviour), training loop, replay, env. Presets are TOML
+//! files in `configs/` (compiled into the binary), parsed with `deny_unknown_fields`, and the
+//! resolved config is stored in every checkpoint.
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use super::dreamer::AgentConfig;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub seed: u64,
+    /// Env frames (agent steps × action repeat) to train for.
+    pub num_train_frames: u64,
+    /// Frames of uniformly random actions before the first update.
+    pub num_seed_frames: u64,
+    /// One update every this many frames.
+    pub train_every_frames: u64,
+    /// Evaluate every this many frames (0: never).
+    pub eval_every_frames: u64,
+    pub num_eval_episodes: u32,
+    pub batch_size: usize,
+    pub batch_length: usize,
+    /// Checkpoint at the first episode end after every this many frames (0: only at the end).
+    pub checkpoint_every_frames: u64,
+    /// Log update metrics every this many updates.
+    pub log_every_updates: u64,
+    /// Open-loop prediction strip every this many frames (0: only at the end).
+    pub report_every_frames: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            seed: 1,
+            num_train_frames: 2_000_010,
+            num_seed_frames: 4000,
+            train_every_frames: 10,
+            eval_every_frames: 10_000,
+            num_eval_episodes: 10,
+            batch_size: 50,
+            batch_length: 50,
+            checkpoint_every_frames: 10_000,
+            log_every_updates: 50,
+            report_every_frames: 0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Capacity in agent steps (FIFO eviction of whole episodes).
+    pub capacity: usize,
+    /// Episodes with fewer steps are not sampled.
+    pub minlen: usize,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig {
+            capacity: 2_000_000,
+            minlen: 50,
+        }
+    }
+}
+
+/// Which observation the world model sees.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum ObsKind {
+    Pixels,
+    State,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Plugin id (`org.reverie.env.pointmass`) or a short name (`pointmass`, `dmc:walker_stand`).
+    pub id: String,
+    /// Extra config TOML handed to the plugin (the seed is added from `train.seed`).
+    pub config: String,
+    pub obs: ObsKind,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            id: "pointmass".into(),
+            config: String::new(),
+            obs: ObsKind::Pixels,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub agent: AgentConfig,
+    pub train: TrainConfig,
+    pub replay: ReplayConfig,
+    pub env: EnvConfig,
+}
+
+/// The presets shipped in `configs/`.
+pub const PRESETS: &[(&str, &str)] = &[
+    (
+        "urlb-pixels",
+        include_str!("../../../configs/urlb-pixels.toml"),
+    ),
+    ("cpu", include_str!("../../../configs/cpu.toml")),
+    ("cpu-state", include_str!("../../../configs/cpu-state.toml")),
+    ("tiny", include_str!("../../../configs/tiny.toml")),
+];
+
+impl Config {
+    pub fn from_toml(text: &str) -> Result<Self> {
+        toml::from_str(text).context("parsing the config")
+    }
+
+    pub fn preset(name: &str) -> Result<Self> {
+        match PRESETS.iter().find(|(n, _)| *n == name) {
+            Some((_, text)) => Self::from_toml(text).with_context(|| format!("preset {name}")),
+            None => bail!(
+                "no preset `{name}` (have: {})",
+                PRESETS
+                    .iter()
+                    .map(|(n, _)| *n)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }
+    }
+
+    /// The plugin id and config TOML for the env, with the seed filled in.
+    pub fn env_plugin(&self) -> Result<(String, String)> {
+        let (id, extra) = resolve_env_name(&self.env.id);
+        let mut table: toml::Table = toml::from_str(&self.env.config)
+            .with_context(|| format!("env.config is not TOML: {:?}", self.env.config))?;
+        for (k, v) in extra {
+            table.entry(k).or_insert(v);
+        }
+        table
+            .entry("seed")
+            .or_insert(toml::Value::Integer(self.train.seed as i64));
+        Ok((id, toml::to_string(&table)?))
+    }
+}
+
+/// Short env names: `pointmass`, `dmc:<task>`; anything with a dot is a plugin id.
+fn resolve_env_name(name: &str) -> (String, Vec<(String, toml::Value)>) {
+    if let Some(task) = name.strip_prefix("dmc:") {
+        return (
+            "org.reverie.env.dmc".into(),
+            vec![("task".into(), toml::Value::String(task.into()))],
+        );
+    }
+    if name.contains('.') {
+        return (name.into(), vec![]);
+    }
+    (format!("org.reverie.env.{name}"), vec![])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_parse_and_reference_defaults_hold() {
+        for (name, _) in PRESETS {
+            Config::preset(name).unwrap();
+        }
+        let r = Config::preset("urlb-pixels").unwrap();
+        assert_eq!(r.agent, AgentConfig::default());
+        assert_eq!(r.train.batch_size, 50);
+        assert_eq!(r.agent.model.rssm.deter, 200);
+        assert_eq!(r.agent.behavior.actor_opt.lr, 8e-5);
+        assert_eq!(r.agent.model.opt.lr, 3e-4);
+    }
+
+    #[test]
+    fn unknown_keys_are_rejected() {
+        let e = Config::from_toml("[train]\nbatchsize = 3\n").unwrap_err();
+        assert!(format!("{e:#}").contains("batchsize"), "{e:#}");
+    }
+
+    #[test]
+    fn env_names_resolve() {
+        let mut c = Config::default();
+        c.env.id = "dmc:walker_stand".into();
+        c.env.config = "image_size = 64".into();
+        let (id, cfg) = c.env_plugin().unwrap();
+        assert_eq!(id, "org.reverie.env.dmc");
+        assert!(
+            cfg.contains("task = \"walker_stand\"") && cfg.contains("seed = 1"),
+            "{cfg}"
+        );
+    }
+}

@@ -1,0 +1,183 @@
+//! PNG output: learning curves (`reverie plot`) and Dreamer-style open-loop prediction strips.
+//!
+//! Text needs a TrueType font: `REVERIE_FONT` names one, else DejaVu Sans / Liberation Sans are
+//! looked up at their usual Linux paths; without any font the images are drawn without text.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use anyhow::{anyhow, Context, Result};
+use candle_core::Tensor;
+use plotters::prelude::*;
+
+fn font_available() -> bool {
+    static FONT: OnceLock<bool> = OnceLock::new();
+    *FONT.get_or_init(|| {
+        let mut candidates: Vec<String> = std::env::var("REVERIE_FONT").into_iter().collect();
+        candidates.extend(
+            [
+                "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+                "/usr/share/fonts/TTF/DejaVuSans.ttf",
+                "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+                "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+            ]
+            .map(String::from),
+        );
+        for c in candidates {
+            if let Ok(bytes) = std::fs::read(&c) {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                if plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok() {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+}
+
+/// One curve: label, points, colour.
+pub struct Series {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Draws panels (title, y label, series) stacked vertically into one PNG, x = frames.
+pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -> Result<()> {
+    let text = font_available();
+    let h = 300 * panels.len().max(1) as u32 + if text { 40 } else { 0 };
+    let root = BitMapBackend::new(path, (900, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = if text {
+        root.titled(title, ("sans-serif", 22))
+            .map_err(|e| anyhow!("{e}"))?
+    } else {
+        root
+    };
+    let areas = root.split_evenly((panels.len().max(1), 1));
+    let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    for (area, (ylabel, series)) in areas.iter().zip(panels) {
+        let pts = series.iter().flat_map(|s| s.points.iter());
+        let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for &(x, y) in pts {
+            if y.is_finite() {
+                x0 = x0.min(x);
+                x1 = x1.max(x);
+                y0 = y0.min(y);
+                y1 = y1.max(y);
+            }
+        }
+        if x0 > x1 {
+            continue;
+        }
+        if x1 <= x0 {
+            x1 = x0 + 1.0;
+        }
+        let pad = ((y1 - y0) * 0.05).max(1e-6);
+        let mut chart = ChartBuilder::on(area);
+        chart.margin(12);
+        if text {
+            chart.x_label_area_size(35).y_label_area_size(60);
+        }
+        let mut chart = chart
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .map_err(|e| anyhow!("{e}"))?;
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("frames").y_desc(ylabel.as_str());
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(|e| anyhow!("{e}"))?;
+        for (i, s) in series.iter().enumerate() {
+            let c = colours[i % colours.len()];
+            let drawn = chart
+                .draw_series(LineSeries::new(s.points.iter().copied(), c.stroke_width(2)))
+                .map_err(|e| anyhow!("{e}"))?;
+            if text {
+                drawn
+                    .label(s.label.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+            }
+        }
+        if text {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// Moving average over `w` points (for noisy episode returns).
+pub fn smooth(points: &[(f64, f64)], w: usize) -> Vec<(f64, f64)> {
+    let w = w.max(1);
+    (0..points.len())
+        .map(|i| {
+            let lo = i.saturating_sub(w - 1);
+            let s: f64 = points[lo..=i].iter().map(|p| p.1).sum();
+            (points[i].0, s / (i - lo + 1) as f64)
+        })
+        .collect()
+}
+
+/// Dreamer's open-loop strip: for each sequence three rows — real frames, the model's frames
+/// (reconstructions for the first `context` steps, then open-loop predictions from the prior
+/// with the replayed actions) and the error (|pred − real|, amplified ×2 around mid grey).
+/// `real`, `pred`: (B, T, C, H, W) in [−0.5, 0.5] (pred may exceed it; it is clamped).
+pub fn openloop_strip(real: &Tensor, pred: &Tensor, context: usize, path: &Path) -> Result<()> {
+    let (b, t, c, h, w) = real.dims5()?;
+    let cols = t.min(25);
+    let stride = (t / cols).max(1);
+    let real = real.flatten_all()?.to_vec1::<f32>()?;
+    let pred = pred.flatten_all()?.to_vec1::<f32>()?;
+    let (ww, hh) = ((cols * (w + 1)) as u32, (b * 3 * (h + 1)) as u32);
+    let root = BitMapBackend::new(path, (ww, hh)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let px = |v: f32| ((v + 0.5).clamp(0.0, 1.0) * 255.0) as u8;
+    for s in 0..b {
+        for col in 0..cols {
+            let ti = col * stride;
+            for (row, kind) in [(0, 0), (1, 1), (2, 2)] {
+                let oy = ((s * 3 + row) * (h + 1)) as i32;
+                let ox = (col * (w + 1)) as i32;
+                for y in 0..h {
+                    for x in 0..w {
+                        let mut rgb = [0u8; 3];
+                        for (ch, out) in rgb.iter_mut().enumerate().take(c.min(3)) {
+                            let i = (((s * t + ti) * c + ch) * h + y) * w + x;
+                            *out = match kind {
+                                0 => px(real[i]),
+                                1 => px(pred[i]),
+                                _ => px((pred[i] - real[i]).abs() * 2.0 - 0.5),
+                            };
+                        }
+                        if c == 1 {
+                            rgb = [rgb[0]; 3];
+                        }
+                        root.draw_pixel(
+                            (ox + x as i32, oy + y as i32),
+                            &RGBColor(rgb[0], rgb[1], rgb[2]),
+                        )
+                        .map_err(|e| anyhow!("{e}"))?;
+                    }
+                }
+                if ti < context && row == 1 {
+                    // A red tick above reconstructed (context) frames.
+                    for x in 0..w as i32 / 4 {
+                        root.draw_pixel((ox + x, oy), &RED)
+                            .map_err(|e| anyhow!("{e}"))?;
+                    }
+                }
+            }
+        }
+    }
+    root.present()
+        .map_err(|e| anyhow!("{e}"))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
