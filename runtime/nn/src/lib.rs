@@ -7,6 +7,7 @@
 //! seeded).
 
 pub mod dist;
+pub mod kernels;
 pub mod layers;
 pub mod norm;
 pub mod optim;

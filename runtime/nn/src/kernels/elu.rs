@@ -1,0 +1,303 @@
+//! ELU(α = 1) and fused bias + ELU, forward and backward in one pass each.
+//!
+//! candle's ELU is a branchy scalar closure calling libm `exp` (4–8× slower than torch), and its
+//! backward builds the derivative from masks in ~8 full passes (reference/candle.md §6.5). Here
+//! the forward is one branch-free loop with a polynomial `exp` that the compiler vectorises
+//! (AVX-512 or AVX2 picked at run time), and the backward reads only the output:
+//! ELU'(x) = 1 where y > 0, y + 1 elsewhere.
+
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::{cpu_slice, from_vec, with_f32};
+
+/// Elementwise work below this many elements stays on the calling thread.
+const PAR_MIN: usize = 1 << 16;
+const PAR_CHUNK: usize = 1 << 14;
+
+/// e^x for x ≤ 0 (inputs below −87 give ≈ 0): 2^n · p(r) with n = round(x / ln 2),
+/// r = x − n·ln 2 ∈ [−ln2/2, ln2/2] and p the degree-6 Taylor polynomial (truncation error
+/// r⁷/7! < 1.2e-7 relative). Branch-free so that loops over it vectorise.
+#[inline(always)]
+pub(crate) fn exp_nonpos(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
+    let x = x.max(-87.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // n ∈ [−126, 0], so n + 127 is a valid biased exponent.
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+#[inline(always)]
+fn elu1(v: f32) -> f32 {
+    let e = exp_nonpos(v.min(0.0)) - 1.0;
+    if v > 0.0 {
+        v
+    } else {
+        e
+    }
+}
+
+#[inline(always)]
+fn delu_from_y(y: f32) -> f32 {
+    if y > 0.0 {
+        1.0
+    } else {
+        y + 1.0
+    }
+}
+
+#[inline(always)]
+fn fwd_body(x: &[f32], b: &[f32], y: &mut [f32]) {
+    if b.is_empty() {
+        for (o, &v) in y.iter_mut().zip(x) {
+            *o = elu1(v);
+        }
+    } else {
+        let n = b.len();
+        for (yr, xr) in y.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
+            for ((o, &v), &bb) in yr.iter_mut().zip(xr).zip(b) {
+                *o = elu1(v + bb);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn bwd_body(g: &[f32], y: &[f32], gx: &mut [f32]) {
+    for ((o, &gg), &yy) in gx.iter_mut().zip(g).zip(y) {
+        *o = gg * delu_from_y(yy);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn fwd_avx512(x: &[f32], b: &[f32], y: &mut [f32]) {
+        super::fwd_body(x, b, y)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn fwd_avx2(x: &[f32], b: &[f32], y: &mut [f32]) {
+        super::fwd_body(x, b, y)
+    }
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn bwd_avx512(g: &[f32], y: &[f32], gx: &mut [f32]) {
+        super::bwd_body(g, y, gx)
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn bwd_avx2(g: &[f32], y: &[f32], gx: &mut [f32]) {
+        super::bwd_body(g, y, gx)
+    }
+}
+
+fn fwd_dispatch(x: &[f32], b: &[f32], y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: each variant runs only where the CPU reports its features.
+        if is_x86_feature_detected!("avx512f") {
+            return unsafe { simd::fwd_avx512(x, b, y) };
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return unsafe { simd::fwd_avx2(x, b, y) };
+        }
+    }
+    fwd_body(x, b, y)
+}
+
+fn bwd_dispatch(g: &[f32], y: &[f32], gx: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: as above.
+        if is_x86_feature_detected!("avx512f") {
+            return unsafe { simd::bwd_avx512(g, y, gx) };
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            return unsafe { simd::bwd_avx2(g, y, gx) };
+        }
+    }
+    bwd_body(g, y, gx)
+}
+
+/// y = ELU(x + b) with `b` broadcast over rows of length b.len() (empty `b`: no bias).
+pub fn elu_forward(x: &[f32], b: &[f32], y: &mut [f32]) {
+    assert_eq!(x.len(), y.len());
+    if x.len() < PAR_MIN {
+        return fwd_dispatch(x, b, y);
+    }
+    // Chunks hold whole rows so the bias lines up.
+    let row = b.len().max(1);
+    let chunk = PAR_CHUNK.div_ceil(row) * row;
+    y.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(yc, xc)| fwd_dispatch(xc, b, yc));
+}
+
+/// gx = g · ELU'(from y).
+pub fn elu_backward(g: &[f32], y: &[f32], gx: &mut [f32]) {
+    assert_eq!(g.len(), y.len());
+    assert_eq!(g.len(), gx.len());
+    if g.len() < PAR_MIN {
+        return bwd_dispatch(g, y, gx);
+    }
+    gx.par_chunks_mut(PAR_CHUNK)
+        .zip(g.par_chunks(PAR_CHUNK).zip(y.par_chunks(PAR_CHUNK)))
+        .for_each(|(o, (gc, yc))| bwd_dispatch(gc, yc, o));
+}
+
+fn elu_grad(y: &Tensor, g: &Tensor) -> Result<Tensor> {
+    let gx = with_f32(y, |ys| {
+        with_f32(g, |gs| {
+            let mut gx = vec![0.0f32; ys.len()];
+            elu_backward(gs, ys, &mut gx);
+            gx
+        })
+    })??;
+    from_vec(gx, y.dims(), y)
+}
+
+/// ELU(α = 1) as a candle op.
+#[derive(Clone, Copy, Debug)]
+pub struct EluOp;
+
+impl CustomOp1 for EluOp {
+    fn name(&self) -> &'static str {
+        "reverie-elu"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = cpu_slice(s, l)?;
+        let mut y = vec![0.0f32; x.len()];
+        elu_forward(x, &[], &mut y);
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+    fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(elu_grad(y, g)?))
+    }
+}
+
+/// ELU(x + b), `b` broadcast along the last dimension, as a candle op.
+#[derive(Clone, Copy, Debug)]
+pub struct BiasEluOp;
+
+impl CustomOp2 for BiasEluOp {
+    fn name(&self) -> &'static str {
+        "reverie-bias-elu"
+    }
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let n = *lx.dims().last().unwrap_or(&0);
+        if lb.dims() != [n] || n == 0 {
+            bail!("reverie bias_elu: x {:?}, bias {:?}", lx.dims(), lb.dims());
+        }
+        let x = cpu_slice(sx, lx)?;
+        let mut y = vec![0.0f32; x.len()];
+        elu_forward(x, cpu_slice(sb, lb)?, &mut y);
+        Ok((CpuStorage::F32(y), lx.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let gx = elu_grad(y, g)?;
+        let gb = if b.track_op() {
+            let n = b.elem_count();
+            let gb = with_f32(&gx, |v| {
+                let mut s = vec![0.0f32; n];
+                for r in v.chunks_exact(n) {
+                    for (a, &c) in s.iter_mut().zip(r) {
+                        *a += c;
+                    }
+                }
+                s
+            })?;
+            Some(from_vec(gb, b.dims(), b)?)
+        } else {
+            None
+        };
+        Ok((x.track_op().then_some(gx), gb))
+    }
+}
+
+/// ELU(α = 1) through the vectorised kernel.
+pub fn elu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(EluOp)
+}
+
+/// ELU(x + b) with `b` (x's last dimension) through the fused kernel.
+pub fn bias_elu(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(&b.contiguous()?, BiasEluOp)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::test_util::{assert_close, grads_of};
+    use crate::rng::Rng;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn kernels_exp_is_accurate_on_the_nonpositive_range() {
+        let mut worst = 0.0f64;
+        for i in 0..200_000 {
+            let x = -(i as f32) * 87.0 / 200_000.0;
+            let want = (x as f64).exp();
+            let got = exp_nonpos(x) as f64;
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 4e-7, "worst relative error {worst:e}");
+        assert_eq!(exp_nonpos(-1e9), exp_nonpos(-87.0));
+        assert_eq!(exp_nonpos(0.0), 1.0);
+    }
+
+    #[test]
+    fn kernels_elu_matches_candle_forward_and_backward() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(30);
+        // Odd sizes, and one above the parallel threshold.
+        for shape in [vec![1], vec![7, 13], vec![3, 5, 17], vec![70_001]] {
+            let x0 = (rng.normal_tensor(shape.as_slice(), &dev)? * 3.0)?;
+            let x = Var::from_tensor(&x0)?;
+            let fast = elu(&x)?;
+            let refr = x.elu(1.0)?;
+            assert_close(&format!("{shape:?} fwd"), &fast, &refr, 1e-6)?;
+            let r = rng.normal_tensor(shape.as_slice(), &dev)?;
+            let gf = grads_of(&(fast * &r)?, &[&x])?;
+            let gr = grads_of(&(refr * &r)?, &[&x])?;
+            assert_close(&format!("{shape:?} bwd"), &gf[0], &gr[0], 1e-6)?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn kernels_bias_elu_matches_candle_forward_and_backward() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(31);
+        for (rows, n) in [(1, 1), (5, 3), (16, 200), (333, 401)] {
+            let x = Var::from_tensor(&rng.normal_tensor((rows, n), &dev)?)?;
+            let b = Var::from_tensor(&rng.normal_tensor(n, &dev)?)?;
+            let fast = bias_elu(&x, &b)?;
+            let refr = x.broadcast_add(&b)?.elu(1.0)?;
+            assert_close(&format!("{rows}x{n} fwd"), &fast, &refr, 1e-6)?;
+            let r = rng.normal_tensor((rows, n), &dev)?;
+            let gf = grads_of(&(fast * &r)?, &[&x, &b])?;
+            let gr = grads_of(&(refr * &r)?, &[&x, &b])?;
+            assert_close(&format!("{rows}x{n} dx"), &gf[0], &gr[0], 1e-6)?;
+            assert_close(&format!("{rows}x{n} db"), &gf[1], &gr[1], 1e-6)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,100 @@
+//! Fast CPU kernels as candle custom ops (issue 5).
+//!
+//! Stock candle 0.11 runs `conv_transpose2d` (and with it every conv input gradient) as a
+//! direct loop, computes gradients for inputs that need none, and runs elementwise ops as
+//! scalar closures (reference/candle.md §6). The ops here replace the hot ones behind the small
+//! functions of [`crate::layers`]:
+//!
+//! - [`conv::conv2d`], [`conv::conv_transpose2d`]: im2col / col2im + GEMM (the `gemm` crate
+//!   with AVX-512 microkernels), bias fused, no input gradient for untracked inputs;
+//! - [`elu::elu`] and [`elu::bias_elu`]: vectorised ELU (and bias + ELU), forward and backward
+//!   in one pass each.
+//!
+//! Every op is tested against candle's own ops on random shapes, forward and backward.
+//!
+//! The kernels are on by default. [`set_enabled`]`(false)` (or `REVERIE_KERNELS=0` in the
+//! environment, read once) routes the layer functions back to candle's reference ops, which
+//! the benchmarks and the fixture tests use to compare the two paths.
+
+pub mod conv;
+pub mod elu;
+pub mod gemm;
+
+use std::sync::atomic::{AtomicU8, Ordering};
+
+use candle_core::{bail, CpuStorage, DType, Device, Layout, Result, Storage, Tensor};
+
+pub use conv::{conv2d, conv_transpose2d};
+pub use elu::{bias_elu, elu};
+
+// 0 = unread, 1 = off, 2 = on.
+static ENABLED: AtomicU8 = AtomicU8::new(0);
+
+/// Whether the layer functions use these kernels (default: yes, unless `REVERIE_KERNELS=0`).
+pub fn enabled() -> bool {
+    match ENABLED.load(Ordering::Relaxed) {
+        0 => {
+            let on = std::env::var("REVERIE_KERNELS").map_or(true, |v| v != "0");
+            ENABLED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+            on
+        }
+        v => v == 2,
+    }
+}
+
+/// Switches the layer functions between these kernels and candle's reference ops.
+pub fn set_enabled(on: bool) {
+    ENABLED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+}
+
+/// Whether a tensor can go through the kernels (f32 on the CPU).
+pub fn applies(t: &Tensor) -> bool {
+    enabled() && t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
+}
+
+/// The f32 data of a contiguous CPU storage.
+fn cpu_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+    let Some((a, b)) = l.contiguous_offsets() else {
+        bail!("reverie kernels need contiguous inputs");
+    };
+    Ok(&s.as_slice::<f32>()?[a..b])
+}
+
+/// Runs `f` on the f32 data of `t` (made contiguous first).
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    match &*st {
+        Storage::Cpu(cs) => Ok(f(cpu_slice(cs, l)?)),
+        _ => bail!("reverie kernels run on the CPU only"),
+    }
+}
+
+/// A new untracked tensor from host data, on `like`'s device.
+fn from_vec(v: Vec<f32>, dims: &[usize], like: &Tensor) -> Result<Tensor> {
+    Tensor::from_vec(v, dims, like.device())
+}
+
+#[cfg(test)]
+pub(crate) mod test_util {
+    use candle_core::{Result, Tensor, Var};
+
+    /// ‖a − b‖ / ‖b‖ ≤ tol (absolute when b = 0), with a readable message.
+    pub fn assert_close(what: &str, a: &Tensor, b: &Tensor, tol: f32) -> Result<()> {
+        assert_eq!(a.dims(), b.dims(), "{what}: shape");
+        let d = (a - b)?.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt();
+        let n = b.sqr()?.sum_all()?.to_scalar::<f32>()?.sqrt();
+        let e = if n > 0.0 { d / n } else { d };
+        assert!(e <= tol, "{what}: relative error {e:.3e} > {tol:e}");
+        Ok(())
+    }
+
+    /// Gradients of `loss.sum_all()` for each var (panics if one is missing).
+    pub fn grads_of(loss: &Tensor, vars: &[&Var]) -> Result<Vec<Tensor>> {
+        let g = loss.sum_all()?.backward()?;
+        Ok(vars
+            .iter()
+            .map(|v| g.get(v.as_tensor()).expect("missing gradient").clone())
+            .collect())
+    }
+}
