@@ -6,10 +6,14 @@
 
 use candle_core::{Result, Tensor, D};
 
+use crate::kernels;
 use crate::params::{Init, Vb};
 
 /// ELU(alpha = 1), differentiable.
 pub fn elu(x: &Tensor) -> Result<Tensor> {
+    if kernels::applies(x) {
+        return kernels::elu(x);
+    }
     x.elu(1.0)
 }
 
@@ -56,6 +60,14 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+/// `ELU(x @ w + b)`; the bias add and the ELU run as one fused kernel when the kernels are on.
+pub fn linear_elu(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    match b {
+        Some(b) if kernels::applies(x) => kernels::bias_elu(&linear(x, w, None)?, b),
+        _ => elu(&linear(x, w, b)?),
+    }
+}
+
 /// Layer norm over the last dimension from differentiable primitives (biased variance, as torch).
 pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
     let mean = x.mean_keepdim(D::Minus1)?;
@@ -67,12 +79,18 @@ pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result
 
 /// Conv2d, no padding, with bias; weight (out, in, k, k).
 pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+    if kernels::applies(x) {
+        return kernels::conv2d(x, w, b, stride);
+    }
     let y = x.conv2d(w, 0, stride, 1, 1)?;
     y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)
 }
 
 /// ConvTranspose2d, no padding, with bias; weight (in, out, k, k) as in torch.
 pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+    if kernels::applies(x) {
+        return kernels::conv_transpose2d(x, w, b, stride);
+    }
     let y = x.conv_transpose2d(w, 0, 0, stride, 1)?;
     y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)
 }
@@ -141,7 +159,7 @@ impl Mlp {
     pub fn hidden(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for l in &self.layers {
-            h = elu(&l.forward(&h)?)?;
+            h = linear_elu(&h, &l.w, l.b.as_ref())?;
         }
         Ok(h)
     }
