@@ -414,7 +414,88 @@ def parts_fixture(seed):
     write("parts.safetensors", T, {"config": CFG, "action_dim": A})
 
 
-if __name__ == "__main__":
+# ---------------------------------------------------------------- benchmark (reference shapes)
+def bench(argv):
+    """bench wm|ac [--batch 50] [--seq 50] [--threads 2] [--reps 3] [--warmup 1]: one world-model
+    update (forward, backward, clip 100, decay, Adam) or one actor-critic update (imagination
+    H=15 from all B*T posterior states, actor and critic steps) at the reference sizes, in fp32
+    eager mode (the reference itself runs fp16 autocast, which the CPU does not accelerate)."""
+    import resource
+    import statistics
+    import time
+    global CFG, M, R, B, S, C, STOCH, FEAT, A
+    which = argv[0]
+    opt = {argv[i].lstrip("-"): argv[i + 1] for i in range(1, len(argv) - 1, 2)}
+    b, t = int(opt.get("batch", 50)), int(opt.get("seq", 50))
+    threads, reps, warm = int(opt.get("threads", 2)), int(opt.get("reps", 3)), int(opt.get("warmup", 1))
+    torch.set_num_threads(threads)
+    CFG = json.loads(json.dumps(CFG))
+    CFG["model"].update({
+        "encoder": {"cnn_depth": 48, "cnn_kernels": [4, 4, 4, 4], "mlp_layers": 4, "mlp_units": 400},
+        "decoder": {"cnn_depth": 48, "cnn_kernels": [5, 5, 6, 6], "mlp_layers": 4, "mlp_units": 400},
+        "rssm": {"deter": 200, "hidden": 200, "stoch": 32, "discrete": 32, "ln_eps": 1e-5},
+        "reward_head": {"layers": 4, "units": 400}})
+    CFG["behavior"].update({"actor": {"layers": 4, "units": 400}, "critic": {"layers": 4, "units": 400},
+                            "actor_ent": 1e-4, "imag_horizon": 15, "reward_norm": {"momentum": 1.0, "scale": 1.0, "eps": 1e-8}})
+    M, R, B = CFG["model"], CFG["model"]["rssm"], CFG["behavior"]
+    S, C = R["stoch"], R["discrete"]
+    STOCH, FEAT, A = S * C, S * C + R["deter"], 6
+    g = torch.Generator().manual_seed(0)
+    W = make_weights("pixels", g)
+    P = {k: v.clone().requires_grad_(True) for k, v in W.items()}
+    group = lambda pre: [P[k] for k in P if k.startswith(pre)]
+
+    class RefOpt:  # the reference's Optimizer: clip, multiplicative decay, Adam(eps 1e-5)
+        def __init__(s, ps, lr):
+            s.ps, s.o = ps, torch.optim.Adam(ps, lr=lr, eps=1e-5)
+        def step(s, loss):
+            s.o.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(s.ps, 100.0)
+            with torch.no_grad():
+                for p in s.ps:
+                    p.mul_(1 - 1e-6)
+            s.o.step()
+
+    batch = batch_for("pixels", g, b, t)
+    wm_opt = RefOpt(group(("encoder.", "rssm.", "decoder.", "heads.")), 3e-4)
+    actor_opt, critic_opt = RefOpt(group("actor."), 8e-5), RefOpt(group("critic."), 8e-5)
+    with torch.no_grad():
+        _, _, st, de = wm_loss(P, "pixels", batch, [torch.rand(b, S, C) for _ in range(t)])
+    stoch0, deter0 = st.reshape(b * t, STOCH), de.reshape(b * t, R["deter"])
+
+    def wm_step():
+        out, _, _, _ = wm_loss(P, "pixels", batch, [torch.rand(b, S, C) for _ in range(t)])
+        wm_opt.step(out["loss"])
+
+    def ac_step():
+        for k, p in P.items():
+            p.requires_grad_(k.startswith(("actor.", "critic.")))
+        n = b * t
+        noise = []
+        for _ in range(B["imag_horizon"]):
+            noise += [torch.randn(n, A), torch.rand(n, S, C)]
+        al, cl, _, _, _ = ac_losses(P, stoch0, deter0, noise)
+        actor_opt.step(al)
+        critic_opt.step(cl)
+        for p in P.values():
+            p.requires_grad_(True)
+
+    f = wm_step if which == "wm" else ac_step
+    ts = []
+    for i in range(warm + reps):
+        t0 = time.perf_counter(); f(); dt = (time.perf_counter() - t0) * 1e3
+        if i >= warm:
+            ts.append(dt)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(dict(fw="torch", bench=f"{which}_update", variant=f"b{b}_t{t}", threads=str(threads),
+                          median_ms=round(statistics.median(ts), 3), min_ms=round(min(ts), 3), reps=len(ts),
+                          all_ms=[round(x, 1) for x in ts], peak_rss_mb=round(peak))), flush=True)
+
+
+if __name__ == "__main__" and len(sys.argv) > 1 and sys.argv[1] == "bench":
+    bench(sys.argv[2:])
+elif __name__ == "__main__":
     os.makedirs(OUT, exist_ok=True)
     torch.manual_seed(0)
     wm_fixture("pixels", 1)

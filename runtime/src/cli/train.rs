@@ -36,6 +36,9 @@ pub(super) struct TrainArgs {
     /// Continue the run in --run from its latest checkpoint (its stored config is used).
     #[arg(long)]
     resume: bool,
+    /// Override a config key, e.g. `--set train.batch_size=8` (TOML value syntax; repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -48,6 +51,7 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
         )?,
         None => Config::preset(&a.preset)?,
     };
+    cfg = apply_overrides(cfg, &a.set)?;
     if let Some(e) = &a.env {
         cfg.env.id = e.clone();
     }
@@ -113,6 +117,40 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
         t.st.last_eval.map_or("-".into(), |v| format!("{v:.1}"))
     );
     Ok(())
+}
+
+/// Applies `a.b.c=value` overrides to a config through its TOML form.
+fn apply_overrides(cfg: Config, sets: &[String]) -> Result<Config> {
+    if sets.is_empty() {
+        return Ok(cfg);
+    }
+    let mut v = toml::Value::try_from(&cfg)?;
+    for s in sets {
+        let (key, val) = s
+            .split_once('=')
+            .with_context(|| format!("--set {s}: expected KEY=VALUE"))?;
+        let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("x = {val}"))
+            .map(|mut t| t.remove("x").unwrap())
+            .unwrap_or_else(|_| toml::Value::String(val.to_string()));
+        let mut cur = &mut v;
+        let parts: Vec<&str> = key.trim().split('.').collect();
+        for (i, p) in parts.iter().enumerate() {
+            let table = cur
+                .as_table_mut()
+                .with_context(|| format!("--set {key}: {p} is not a table"))?;
+            if i + 1 == parts.len() {
+                if !table.contains_key(*p) {
+                    bail!("--set {key}: no such config key");
+                }
+                table.insert(p.to_string(), parsed.clone());
+                break;
+            }
+            cur = table
+                .get_mut(*p)
+                .with_context(|| format!("--set {key}: no such config key"))?;
+        }
+    }
+    Ok(v.try_into()?)
 }
 
 #[derive(Args, Debug)]

@@ -151,7 +151,18 @@ impl Dreamer {
     /// the task reward: reward_fn = reward head mean).
     pub fn update(&mut self, batch: &Batch, noise: &mut dyn Noise) -> Result<UpdateMetrics> {
         let mut m = UpdateMetrics::default();
-        // World model.
+        let start = self.update_model(batch, noise, &mut m)?;
+        self.update_behavior(&start, noise, &mut m)?;
+        Ok(m)
+    }
+
+    /// The world-model step; returns every posterior state (detached), where imagination starts.
+    pub fn update_model(
+        &mut self,
+        batch: &Batch,
+        noise: &mut dyn Noise,
+        m: &mut UpdateMetrics,
+    ) -> Result<State> {
         let (loss, out, wm) = self.wm.loss(batch, noise)?;
         let grads = loss.backward()?;
         let info = self.model_opt.step(&grads)?;
@@ -165,11 +176,17 @@ impl Dreamer {
         m.model_kl = wm.model_kl;
         m.prior_ent = wm.prior_ent;
         m.post_ent = wm.post_ent;
+        Ok(out.observed.flat_states()?.detach())
+    }
 
-        // Actor-critic from every posterior state (detached), with the world model frozen.
-        let start = out.observed.flat_states()?.detach();
-        drop(out);
-        let (actor_loss, critic_loss, ac, _) = self.ac_losses(&start, noise)?;
+    /// The actor-critic step from `start` with the world model frozen, then the slow-critic copy.
+    pub fn update_behavior(
+        &mut self,
+        start: &State,
+        noise: &mut dyn Noise,
+        m: &mut UpdateMetrics,
+    ) -> Result<()> {
+        let (actor_loss, critic_loss, ac, _) = self.ac_losses(start, noise)?;
         let ga = actor_loss.backward()?;
         let ia = self.actor_opt.step(&ga)?;
         drop(ga);
@@ -191,7 +208,7 @@ impl Dreamer {
             self.store.copy_prefix("critic.", "critic_slow.")?;
         }
         self.updates += 1;
-        Ok(m)
+        Ok(())
     }
 
     /// Imagination from `start` with the frozen world model, the reward head (normalised) and

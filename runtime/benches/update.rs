@@ -1,0 +1,97 @@
+//! One world-model update and one actor-critic update at the reference shapes, timed like
+//! `scripts/torch_fixtures.py bench` (its PyTorch twin): median over `--reps` after `--warmup`.
+//!
+//!     cargo bench -p reverie --bench update -- wm --batch 50 --seq 50 --reps 3 --warmup 1
+//!     cargo bench -p reverie --bench update -- ac --batch 16 --seq 50
+//!
+//! Prints one JSON line per measurement (fw, bench, variant, threads, median_ms, min_ms, reps,
+//! all_ms, peak_rss_mb). Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the caller.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use reverie::model::{Batch, ObsSpace, State};
+use reverie::train::dreamer::{AgentConfig, Dreamer, UpdateMetrics};
+use reverie_nn::Rng;
+
+fn arg(args: &[String], k: &str, d: usize) -> usize {
+    args.iter()
+        .position(|a| a == k)
+        .and_then(|i| args.get(i + 1))
+        .map_or(d, |v| v.parse().expect("number"))
+}
+
+fn peak_rss_mb() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let which = args
+        .iter()
+        .skip(1)
+        .find(|a| *a == "wm" || *a == "ac")
+        .cloned()
+        .unwrap_or_else(|| "wm".into());
+    let (b, t) = (arg(&args, "--batch", 50), arg(&args, "--seq", 50));
+    let (reps, warm) = (arg(&args, "--reps", 3), arg(&args, "--warmup", 1));
+    let a = 6;
+    let dev = Device::Cpu;
+    let mut rng = Rng::new(0);
+    let obs = ObsSpace::Pixels {
+        height: 64,
+        width: 64,
+        channels: 3,
+    };
+    let mut agent = Dreamer::new(&AgentConfig::default(), &obs, a, &mut rng, &dev).unwrap();
+    let mut first = vec![0f32; b * t];
+    for i in 0..b {
+        first[i * t] = 1.0;
+    }
+    let batch = Batch {
+        obs: rng
+            .uniform_tensor((b, t, 3, 64, 64), -0.5, 0.5, &dev)
+            .unwrap(),
+        action: rng.uniform_tensor((b, t, a), -1.0, 1.0, &dev).unwrap(),
+        reward: rng.normal_tensor((b, t), &dev).unwrap(),
+        is_first: Tensor::from_vec(first, (b, t), &dev).unwrap(),
+    };
+    // Start states for the actor-critic: the posterior of one world-model pass.
+    let mut m = UpdateMetrics::default();
+    let start: State = agent.update_model(&batch, &mut rng, &mut m).unwrap();
+    let mut times = Vec::new();
+    for i in 0..warm + reps {
+        let t0 = Instant::now();
+        let mut m = UpdateMetrics::default();
+        if which == "wm" {
+            agent.update_model(&batch, &mut rng, &mut m).unwrap();
+        } else {
+            agent.update_behavior(&start, &mut rng, &mut m).unwrap();
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        assert!(m.missing_grads.is_empty());
+        if i >= warm {
+            times.push(ms);
+        }
+    }
+    let min = times.iter().cloned().fold(f64::MAX, f64::min);
+    let all: Vec<String> = times.iter().map(|x| format!("{x:.1}")).collect();
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
+    println!(
+        "{{\"fw\":\"candle\",\"bench\":\"{which}_update\",\"variant\":\"b{b}_t{t}\",\"threads\":\"{threads}\",\"median_ms\":{:.3},\"min_ms\":{min:.3},\"reps\":{},\"all_ms\":[{}],\"peak_rss_mb\":{:.0}}}",
+        median(&mut times),
+        times.len(),
+        all.join(","),
+        peak_rss_mb()
+    );
+}
