@@ -63,7 +63,7 @@ pub fn global_norm(vars: &[(String, Var)], grads: &GradStore) -> Result<f32> {
     let mut sq = Vec::new();
     for (_, v) in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sq.push(g.sqr()?.sum_all()?);
+            sq.push(g.detach().sqr()?.sum_all()?);
         }
     }
     if sq.is_empty() {
@@ -96,6 +96,11 @@ impl Adam {
         self.t
     }
 
+    /// First and second moments, in `vars()` order.
+    pub fn moments(&self) -> (&[Tensor], &[Tensor]) {
+        (&self.m, &self.v)
+    }
+
     /// Clip, decay, step. `grads` may hold gradients of other variables too; they are ignored.
     pub fn step(&mut self, grads: &GradStore) -> Result<StepInfo> {
         let norm = global_norm(&self.vars, grads)?;
@@ -118,24 +123,27 @@ impl Adam {
         let mut missing = Vec::new();
         for (i, (name, var)) in self.vars.iter().enumerate() {
             if self.cfg.wd > 0.0 {
-                var.set(&var.as_tensor().affine(1.0 - self.cfg.wd, 0.0)?)?;
+                var.set(&var.as_tensor().detach().affine(1.0 - self.cfg.wd, 0.0)?)?;
             }
             let Some(g) = grads.get(var.as_tensor()) else {
                 missing.push(name.clone());
                 continue;
             };
+            // Gradients computed from variables carry a graph (candle tracks ops on them);
+            // detach, or each moment would keep the previous step's graph alive forever.
+            let g = g.detach();
             let g = if scale != 1.0 {
                 g.affine(scale, 0.0)?
             } else {
-                g.clone()
+                g
             };
             let m = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
             let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let denom = ((&v * (1.0 / bc2))?.sqrt()? + self.cfg.eps)?;
             let upd = (m.div(&denom)? * step_size)?;
-            var.set(&(var.as_tensor() - upd)?)?;
-            self.m[i] = m;
-            self.v[i] = v;
+            var.set(&(var.as_tensor().detach() - upd)?)?;
+            self.m[i] = m.detach();
+            self.v[i] = v.detach();
         }
         Ok(StepInfo {
             grad_norm: norm,
@@ -225,8 +233,32 @@ mod tests {
         let g = loss.backward()?;
         let info = opt.step(&g)?;
         assert!((info.grad_norm - 5.0).abs() < 1e-6);
+        // Moments must not keep a graph (that leaked every step's graph before).
+        let (m, v) = opt.moments();
+        assert!(m.iter().chain(v).all(|t| !t.track_op()));
         assert!(info.missing.is_empty());
         assert_eq!(opt.steps(), 1);
+        Ok(())
+    }
+
+    #[test]
+    fn moments_from_tracked_gradients_hold_no_graph() -> Result<()> {
+        let dev = Device::Cpu;
+        let w = Var::new(&[[1.0f32, 2.0], [3.0, 4.0]], &dev)?;
+        let x = Var::new(&[[0.5f32, -1.0]], &dev)?;
+        let mut opt = Adam::new(
+            vec![("w".into(), w.clone()), ("x".into(), x.clone())],
+            AdamConfig::default(),
+        )?;
+        for _ in 0..3 {
+            let y = x.as_tensor().matmul(w.as_tensor())?.sqr()?.sum_all()?;
+            let g = y.backward()?;
+            // x's gradient is computed from w (a Var), so candle tracks it.
+            assert!(g.get(x.as_tensor()).unwrap().track_op());
+            opt.step(&g)?;
+        }
+        let (m, v) = opt.moments();
+        assert!(m.iter().chain(v).all(|t| !t.track_op()));
         Ok(())
     }
 }
