@@ -2,7 +2,7 @@
 
 use reverie_sdk::{
     Env, Meta, Observation, PluginError, PluginResult, RvEnvSpec, Step, RV_ERR_CONFIG,
-    RV_ERR_INTERNAL, RV_ERR_INVALID_ARGUMENT, RV_ERR_IO, RV_ERR_NON_FINITE,
+    RV_ERR_INTERNAL, RV_ERR_INVALID_ARGUMENT, RV_ERR_IO, RV_ERR_NON_FINITE, RV_ERR_STATE,
 };
 
 use crate::env::{DmcEnv, ObsOut};
@@ -15,6 +15,7 @@ impl From<DmcError> for PluginError {
             DmcError::MissingAssets(_) | DmcError::Renderer(_) => RV_ERR_IO,
             DmcError::InvalidInput(_) => RV_ERR_INVALID_ARGUMENT,
             DmcError::NonFinite(_) => RV_ERR_NON_FINITE,
+            DmcError::State(_) => RV_ERR_STATE,
             DmcError::Model(_) | DmcError::Physics(_) => RV_ERR_INTERNAL,
         };
         PluginError::new(status, e.to_string())
@@ -40,6 +41,7 @@ impl Env for DmcPlugin {
         inputs: &[],
         extra_flags: 0,
     };
+    const HAS_STATE: bool = true;
 
     fn create(config_toml: &str) -> PluginResult<Self> {
         Ok(DmcPlugin(DmcEnv::from_toml(config_toml)?))
@@ -77,6 +79,14 @@ impl Env for DmcPlugin {
             is_last: out.is_last,
             is_terminal: false,
         })
+    }
+
+    fn save(&self) -> PluginResult<Vec<u8>> {
+        Ok(self.0.save_state())
+    }
+
+    fn load(&mut self, blob: &[u8]) -> PluginResult<()> {
+        Ok(self.0.load_state(blob)?)
     }
 }
 

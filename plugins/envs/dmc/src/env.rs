@@ -69,6 +69,8 @@ impl Default for DmcConfig {
     }
 }
 
+const STATE_MAGIC: &[u8] = b"reverie-dmc-state-v1\0";
+
 /// Largest frame side accepted.
 pub const MAX_IMAGE_SIDE: u32 = 4096;
 
@@ -366,6 +368,82 @@ impl DmcEnv {
     pub fn state_f64(&mut self) -> &[f64] {
         self.physics.observation(&mut self.state_buf);
         &self.state_buf
+    }
+
+    /// Serialises what a continuation needs: the RNG, the step count and MuJoCo's state
+    /// (time, qpos, qvel, act, ctrl, warm start). Loading it into an env of the same config and
+    /// stepping on gives bitwise the same trajectory.
+    pub fn save_state(&self) -> Vec<u8> {
+        let mut b = Vec::new();
+        b.extend_from_slice(STATE_MAGIC);
+        let name = self.task.name().as_bytes();
+        b.push(name.len() as u8);
+        b.extend_from_slice(name);
+        let steps = self.control_steps.map_or(u64::MAX, |n| n as u64);
+        b.extend_from_slice(&steps.to_le_bytes());
+        self.rng.save(&mut b);
+        let d = self.physics.data();
+        let mut put = |v: &[f64]| v.iter().for_each(|x| b.extend_from_slice(&x.to_le_bytes()));
+        put(&[d.time()]);
+        put(d.qpos());
+        put(d.qvel());
+        put(d.act());
+        put(d.ctrl());
+        put(d.qacc_warmstart());
+        b
+    }
+
+    /// Restores a blob written by [`DmcEnv::save_state`] for the same task.
+    pub fn load_state(&mut self, blob: &[u8]) -> Result<(), DmcError> {
+        let bad = |why: &str| DmcError::State(format!("cannot load dmc state: {why}"));
+        let mut rest = blob
+            .strip_prefix(STATE_MAGIC)
+            .ok_or_else(|| bad("not a dmc state blob (or another version)"))?;
+        let mut take = |n: usize| -> Result<&[u8], DmcError> {
+            if rest.len() < n {
+                return Err(bad("truncated"));
+            }
+            let (a, b) = rest.split_at(n);
+            rest = b;
+            Ok(a)
+        };
+        let n = take(1)?[0] as usize;
+        let name = take(n)?;
+        if name != self.task.name().as_bytes() {
+            return Err(bad(&format!(
+                "saved for {:?}, this env runs {}",
+                String::from_utf8_lossy(name),
+                self.task.name()
+            )));
+        }
+        let steps = u64::from_le_bytes(take(8)?.try_into().unwrap());
+        let rng = RandomState::load(take(RandomState::SAVED_LEN)?).ok_or_else(|| bad("RNG"))?;
+        let m = self.physics.model().ffi();
+        let sizes = [1, m.nq, m.nv, m.na, m.nu, m.nv].map(|x| x as usize);
+        let mut vals = Vec::with_capacity(sizes.len());
+        for n in sizes {
+            let raw = take(8 * n)?;
+            vals.push(
+                raw.chunks(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                    .collect::<Vec<f64>>(),
+            );
+        }
+        if !rest.is_empty() {
+            return Err(bad("trailing bytes"));
+        }
+        if vals.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(bad("non-finite values"));
+        }
+        let limit = self.task.domain().step_limit() as u64;
+        if steps != u64::MAX && steps > limit {
+            return Err(bad("step count beyond the time limit"));
+        }
+        self.rng = rng;
+        self.control_steps = (steps != u64::MAX).then_some(steps as usize);
+        self.physics
+            .restore(vals[0][0], &vals[1], &vals[2], &vals[3], &vals[4], &vals[5]);
+        Ok(())
     }
 
     fn check_obs(&self, obs: &ObsOut<'_>) -> Result<(), DmcError> {

@@ -21,6 +21,9 @@ pub enum DmcError {
     /// An action value is NaN or infinite.
     #[error("dmc: {0}")]
     NonFinite(String),
+    /// A saved state blob is malformed or belongs to another task.
+    #[error("{0}")]
+    State(String),
     /// The simulation could not do what was asked (e.g. no contact-free initial height).
     #[error("dmc physics: {0}")]
     Physics(String),

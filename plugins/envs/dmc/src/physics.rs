@@ -38,10 +38,10 @@ enum Layout {
 /// Options that change the compiled model for rendering (never the physics).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RenderKnobs {
-    /// mujoco.md §3.5's four "fast knobs": no shadow map, no MSAA, an offscreen buffer of the
-    /// image size, no reflections. Frames then differ from dm_control's.
+    /// mujoco.md §3.5's "fast knobs": no shadow map, no MSAA, no reflections (plus the
+    /// image-sized offscreen buffer every mode gets). Frames then differ from dm_control's.
     pub fast: bool,
-    /// The image size; the offscreen buffer is raised to it when the model's is smaller.
+    /// The image size; the offscreen buffer is set to it (0 when pixels are off).
     pub width: u32,
     pub height: u32,
 }
@@ -397,6 +397,28 @@ impl Physics {
         Ok(())
     }
 
+    /// Restores a saved state; then `mj_step1` recomputes what a control step leaves behind
+    /// (positions and velocities up to date), so stepping on continues the same trajectory.
+    pub fn restore(
+        &mut self,
+        time: f64,
+        qpos: &[f64],
+        qvel: &[f64],
+        act: &[f64],
+        ctrl: &[f64],
+        warmstart: &[f64],
+    ) {
+        let d = &mut self.data;
+        d.reset();
+        d.set_time(time);
+        d.qpos_mut().copy_from_slice(qpos);
+        d.qvel_mut().copy_from_slice(qvel);
+        d.act_mut().copy_from_slice(act);
+        d.ctrl_mut().copy_from_slice(ctrl);
+        d.qacc_warmstart_mut().copy_from_slice(warmstart);
+        d.step1();
+    }
+
     /// The flat state observation (dm_control's `flat_observation` order), in f64.
     pub fn observation(&self, out: &mut [f64]) {
         let d = &self.data;
@@ -480,19 +502,17 @@ impl Physics {
     }
 }
 
-/// Visual-only model edits: the offscreen buffer size and, optionally, mujoco.md §3.5's fast knobs.
+/// Visual-only model edits. The offscreen buffer is always made the image size: DMC's 640×480
+/// default only costs a larger clear and MSAA resolve per frame, and frames stay byte-identical
+/// to dm_control's (tests/parity.rs). `fast` adds mujoco.md §3.5's other knobs, which do change
+/// the pixels: no shadow map, no MSAA, no reflections.
 pub fn apply_render_knobs(model: &mut MjModel, knobs: RenderKnobs) {
     let vis = model.vis_mut();
+    vis.global.offwidth = knobs.width.max(1) as i32;
+    vis.global.offheight = knobs.height.max(1) as i32;
     if knobs.fast {
         vis.quality.shadowsize = 0;
         vis.quality.offsamples = 0;
-        vis.global.offwidth = knobs.width as i32;
-        vis.global.offheight = knobs.height as i32;
-    } else {
-        vis.global.offwidth = vis.global.offwidth.max(knobs.width as i32);
-        vis.global.offheight = vis.global.offheight.max(knobs.height as i32);
-    }
-    if knobs.fast {
         model
             .mat_reflectance_mut()
             .iter_mut()

@@ -84,6 +84,40 @@ impl RandomState {
         low + range * self.random_sample()
     }
 
+    /// Appends the generator state (624 words, position, cached gauss) to `out`.
+    pub fn save(&self, out: &mut Vec<u8>) {
+        for w in &self.mt {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        out.extend_from_slice(&(self.pos as u32).to_le_bytes());
+        out.push(self.gauss.is_some() as u8);
+        out.extend_from_slice(&self.gauss.unwrap_or(0.0).to_le_bytes());
+    }
+
+    /// Bytes written by [`RandomState::save`].
+    pub const SAVED_LEN: usize = N * 4 + 4 + 1 + 8;
+
+    /// Restores a state written by [`RandomState::save`]; `None` when it is malformed.
+    pub fn load(b: &[u8]) -> Option<Self> {
+        if b.len() != Self::SAVED_LEN {
+            return None;
+        }
+        let mut mt = [0u32; N];
+        for (i, w) in mt.iter_mut().enumerate() {
+            *w = u32::from_le_bytes(b[4 * i..4 * i + 4].try_into().ok()?);
+        }
+        let pos = u32::from_le_bytes(b[4 * N..4 * N + 4].try_into().ok()?) as usize;
+        if pos > N || b[4 * N + 4] > 1 {
+            return None;
+        }
+        let g = f64::from_le_bytes(b[4 * N + 5..].try_into().ok()?);
+        Some(Self {
+            mt,
+            pos,
+            gauss: (b[4 * N + 4] == 1).then_some(g),
+        })
+    }
+
     /// `standard_normal()` / one element of `randn`: NumPy's legacy polar method.
     pub fn gauss(&mut self) -> f64 {
         if let Some(g) = self.gauss.take() {
@@ -131,6 +165,21 @@ mod tests {
         assert_eq!(r.gauss(), 0.6476885381006925);
         assert_eq!(r.gauss(), 1.5230298564080254);
         assert_eq!(r.gauss(), -0.23415337472333597);
+    }
+
+    #[test]
+    fn save_load_continues_the_sequence() {
+        let mut a = RandomState::new(3);
+        a.random_sample();
+        a.gauss(); // leaves a cached second value
+        let mut blob = Vec::new();
+        a.save(&mut blob);
+        assert_eq!(blob.len(), RandomState::SAVED_LEN);
+        let mut b = RandomState::load(&blob).unwrap();
+        for _ in 0..700 {
+            assert_eq!(a.gauss().to_bits(), b.gauss().to_bits());
+        }
+        assert!(RandomState::load(&blob[1..]).is_none());
     }
 
     #[test]

@@ -106,6 +106,34 @@ impl Instance<'_> {
     }
 }
 
+impl Instance<'_> {
+    pub fn save(&self) -> Vec<u8> {
+        unsafe extern "C" fn write(
+            ctx: *mut std::ffi::c_void,
+            data: *const u8,
+            len: usize,
+        ) -> RvStatus {
+            let v = unsafe { &mut *(ctx as *mut Vec<u8>) };
+            v.extend_from_slice(unsafe { std::slice::from_raw_parts(data, len) });
+            RV_OK
+        }
+        let mut buf = Vec::<u8>::new();
+        let w = RvWriter {
+            struct_size: size_of::<RvWriter>() as u32,
+            ctx: &mut buf as *mut Vec<u8> as *mut _,
+            write: Some(write),
+        };
+        assert_eq!(unsafe { self.p.vt.save.unwrap()(self.inst, &w) }, RV_OK);
+        buf
+    }
+    pub fn load(&mut self, blob: &[u8]) -> Result<(), (RvStatus, String)> {
+        match unsafe { self.p.vt.load.unwrap()(self.inst, blob.as_ptr(), blob.len()) } {
+            RV_OK => Ok(()),
+            s => Err((s, self.last_error())),
+        }
+    }
+}
+
 impl Drop for Instance<'_> {
     fn drop(&mut self) {
         unsafe { self.p.vt.destroy.unwrap()(self.inst) }
@@ -310,4 +338,23 @@ fn several_pixel_envs_in_one_process() {
     };
     assert!(distinct(&pa) > 50, "walker frame looks flat");
     assert!(distinct(&pb) > 50, "quadruped frame looks flat");
+}
+
+#[test]
+fn save_and_load_through_the_abi() {
+    let p = Plugin::load();
+    let cfg = "task = \"walker_walk\"\nimage_size = 0\nstate = true\n";
+    let mut a = p.create(cfg).unwrap();
+    let mut b = p.create(cfg).unwrap();
+    let (mut sa, mut sb) = (vec![0f32; 24], vec![0f32; 24]);
+    a.reset(&mut [], &mut sa).unwrap();
+    a.step(&[0.5; 6], &mut [], &mut sa).unwrap();
+    let blob = a.save();
+    b.load(&blob).unwrap();
+    let ra = a.step(&[-0.2; 6], &mut [], &mut sa).unwrap();
+    let rb = b.step(&[-0.2; 6], &mut [], &mut sb).unwrap();
+    assert_eq!((ra.reward, &sa), (rb.reward, &sb));
+    let (code, msg) = b.load(b"not a state").unwrap_err();
+    assert_eq!(code, RV_ERR_STATE);
+    assert!(msg.contains("dmc state"), "{msg}");
 }

@@ -222,3 +222,44 @@ fn fast_render_is_a_different_but_similar_picture() {
     .unwrap();
     assert!(px.iter().any(|v| *v > 100));
 }
+
+#[test]
+fn save_and_load_continue_bitwise() {
+    for task in [Task::WalkerFlip, Task::QuadrupedRun] {
+        let actions: Vec<Vec<f32>> = (0..30)
+            .map(|t| {
+                (0..task.domain().action_dim())
+                    .map(|i| ((t * 7 + i) as f32 * 0.61).cos())
+                    .collect()
+            })
+            .collect();
+        let mut a = state_env(task, 8, 2);
+        a.reset(ObsOut::default()).unwrap();
+        for act in &actions[..10] {
+            a.step(act, ObsOut::default()).unwrap();
+        }
+        let blob = a.save_state();
+        let mut b = state_env(task, 99, 2);
+        b.load_state(&blob).unwrap();
+        assert_eq!(b.control_steps(), Some(20));
+        for act in &actions[10..] {
+            let ra = a.step(act, ObsOut::default()).unwrap();
+            let rb = b.step(act, ObsOut::default()).unwrap();
+            assert_eq!(ra, rb);
+            assert_eq!(a.state_f64(), b.state_f64());
+        }
+        // The RNG came along: the next episodes start alike.
+        a.reset(ObsOut::default()).unwrap();
+        b.reset(ObsOut::default()).unwrap();
+        assert_eq!(a.state_f64(), b.state_f64());
+        // Malformed or foreign blobs are refused and leave the env as it was.
+        let before = b.save_state();
+        assert!(b.load_state(&blob[..blob.len() - 1]).is_err());
+        assert!(b.load_state(b"junk").is_err());
+        let mut other = state_env(Task::WalkerStand, 0, 2);
+        other.reset(ObsOut::default()).unwrap();
+        let err = b.load_state(&other.save_state()).unwrap_err().to_string();
+        assert!(err.contains("walker_stand"), "{err}");
+        assert_eq!(b.save_state(), before);
+    }
+}
