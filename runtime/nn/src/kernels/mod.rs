@@ -12,6 +12,9 @@
 //!
 //! Every op is tested against candle's own ops on random shapes, forward and backward.
 //!
+//! [`tune_allocator`] is a process-wide glibc malloc setting that removes the page-fault cost of
+//! candle's per-op allocations; the runtime should call it once at start-up.
+//!
 //! The kernels are on by default. [`set_enabled`]`(false)` (or `REVERIE_KERNELS=0` in the
 //! environment, read once) routes the layer functions back to candle's reference ops, which
 //! the benchmarks and the fixture tests use to compare the two paths.
@@ -45,6 +48,37 @@ pub fn enabled() -> bool {
 /// Switches the layer functions between these kernels and candle's reference ops.
 pub fn set_enabled(on: bool) {
     ENABLED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+}
+
+/// Keeps freed memory in the process instead of returning it to the kernel after every op.
+///
+/// candle allocates a fresh buffer for every op result and gradient; with glibc's defaults
+/// every buffer above 32 MiB (and, dynamically, many smaller ones) is a fresh `mmap`, so each
+/// op pays page faults, page zeroing and `munmap` (perf on a W1 conv layer step: ~30% of the
+/// samples in the kernel's fault path). This sets `M_MMAP_MAX = 0` (all allocations from the
+/// heap), `M_TRIM_THRESHOLD` = 2 GiB and `M_TOP_PAD` = 256 MiB, so freed blocks are reused
+/// without faults. The process keeps its peak heap resident. Call once at start-up; a no-op
+/// outside Linux/glibc. Returns whether the settings were applied.
+pub fn tune_allocator() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_TOP_PAD: i32 = -2;
+        const M_MMAP_MAX: i32 = -4;
+        // SAFETY: mallopt only changes glibc malloc tunables; it is thread-safe.
+        unsafe {
+            mallopt(M_MMAP_MAX, 0) == 1
+                && mallopt(M_TRIM_THRESHOLD, i32::MAX) == 1
+                && mallopt(M_TOP_PAD, 256 << 20) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
 }
 
 /// Whether a tensor can go through the kernels (f32 on the CPU).
