@@ -4,6 +4,7 @@
 
 use candle_core::{DType, Result, Tensor, D};
 
+use crate::kernels;
 use crate::layers::{log_softmax, softmax};
 
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
@@ -12,6 +13,9 @@ const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 /// `logits`, values in (0, 1)) and adds `probs − sg(probs)` (straight-through; seed-code §5.3).
 /// `logits`: (..., classes). The forward value is exactly one-hot; the gradient is that of probs.
 pub fn onehot_st(logits: &Tensor, u: &Tensor) -> Result<Tensor> {
+    if kernels::applies(logits) {
+        return kernels::onehot_st(logits, u);
+    }
     let oh = onehot_sample(logits, u)?;
     let p = softmax(logits)?;
     oh + (&p - p.detach())?
@@ -19,6 +23,9 @@ pub fn onehot_st(logits: &Tensor, u: &Tensor) -> Result<Tensor> {
 
 /// The bare one-hot sample (no gradient), for acting and planning.
 pub fn onehot_sample(logits: &Tensor, u: &Tensor) -> Result<Tensor> {
+    if kernels::applies(logits) {
+        return kernels::onehot_sample(logits, u);
+    }
     let classes = logits.dim(D::Minus1)?;
     let u = u.clamp(1e-6f32, 1.0 - 1e-6f32)?;
     let g = u.log()?.neg()?.log()?.neg()?;
@@ -32,6 +39,9 @@ pub fn onehot_sample(logits: &Tensor, u: &Tensor) -> Result<Tensor> {
 /// KL(p ‖ q) between categoricals given by logits (..., groups, classes), summed over groups and
 /// classes → (...).
 pub fn categorical_kl(p_logits: &Tensor, q_logits: &Tensor) -> Result<Tensor> {
+    if kernels::applies(p_logits) {
+        return kernels::categorical_kl(p_logits, q_logits);
+    }
     let lp = log_softmax(p_logits)?;
     let lq = log_softmax(q_logits)?;
     (lp.exp()? * (&lp - lq)?)?.sum(D::Minus1)?.sum(D::Minus1)

@@ -70,6 +70,9 @@ pub fn linear_elu(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> 
 
 /// Layer norm over the last dimension from differentiable primitives (biased variance, as torch).
 pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result<Tensor> {
+    if kernels::applies(x) {
+        return kernels::layer_norm(x, gamma, beta, eps);
+    }
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;
     let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
@@ -266,6 +269,9 @@ pub fn ln_gru_step(cell: &LnGru, x: &Tensor, h: &Tensor) -> Result<Tensor> {
     let parts = cell
         .ln
         .forward(&cell.lin.forward(&Tensor::cat(&[x, h], 1)?)?)?;
+    if kernels::applies(&parts) {
+        return kernels::gru_gates(&parts, h, cell.update_bias);
+    }
     let reset = sigmoid(&parts.narrow(1, 0, n)?)?;
     let cand = (reset * parts.narrow(1, n, n)?)?.tanh()?;
     let update = sigmoid(&(parts.narrow(1, 2 * n, n)? + cell.update_bias)?)?;

@@ -9,31 +9,12 @@
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::math::exp_nonpos;
 use super::{cpu_slice, from_vec, with_f32};
 
 /// Elementwise work below this many elements stays on the calling thread.
 const PAR_MIN: usize = 1 << 16;
 const PAR_CHUNK: usize = 1 << 14;
-
-/// e^x for x ≤ 0 (inputs below −87 give ≈ 0): 2^n · p(r) with n = round(x / ln 2),
-/// r = x − n·ln 2 ∈ [−ln2/2, ln2/2] and p the degree-6 Taylor polynomial (truncation error
-/// r⁷/7! < 1.2e-7 relative). Branch-free so that loops over it vectorise.
-#[inline(always)]
-pub(crate) fn exp_nonpos(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    const ROUND: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
-    let x = x.max(-87.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    // n ∈ [−126, 0], so n + 127 is a valid biased exponent.
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
-}
 
 #[inline(always)]
 fn elu1(v: f32) -> f32 {
@@ -248,20 +229,6 @@ mod tests {
     use crate::kernels::test_util::{assert_close, grads_of};
     use crate::rng::Rng;
     use candle_core::{Device, Var};
-
-    #[test]
-    fn kernels_exp_is_accurate_on_the_nonpositive_range() {
-        let mut worst = 0.0f64;
-        for i in 0..200_000 {
-            let x = -(i as f32) * 87.0 / 200_000.0;
-            let want = (x as f64).exp();
-            let got = exp_nonpos(x) as f64;
-            worst = worst.max((got - want).abs() / want);
-        }
-        assert!(worst < 4e-7, "worst relative error {worst:e}");
-        assert_eq!(exp_nonpos(-1e9), exp_nonpos(-87.0));
-        assert_eq!(exp_nonpos(0.0), 1.0);
-    }
 
     #[test]
     fn kernels_elu_matches_candle_forward_and_backward() -> Result<()> {

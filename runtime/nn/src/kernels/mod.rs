@@ -8,7 +8,10 @@
 //! - [`conv::conv2d`], [`conv::conv_transpose2d`]: im2col / col2im + GEMM (the `gemm` crate
 //!   with AVX-512 microkernels), bias fused, no input gradient for untracked inputs;
 //! - [`elu::elu`] and [`elu::bias_elu`]: vectorised ELU (and bias + ELU), forward and backward
-//!   in one pass each.
+//!   in one pass each;
+//! - [`rnn::layer_norm`] and [`rnn::gru_gates`]: DreamerV2's LN-GRU cell as two fused ops;
+//! - [`cat::onehot_st`], [`cat::onehot_sample`], [`cat::categorical_kl`]: the 32×32 latents'
+//!   straight-through Gumbel-max sample and KL, one op each.
 //!
 //! Every op is tested against candle's own ops on random shapes, forward and backward.
 //!
@@ -19,16 +22,21 @@
 //! environment, read once) routes the layer functions back to candle's reference ops, which
 //! the benchmarks and the fixture tests use to compare the two paths.
 
+pub mod cat;
 pub mod conv;
 pub mod elu;
 pub mod gemm;
+pub mod math;
+pub mod rnn;
 
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use candle_core::{bail, CpuStorage, DType, Device, Layout, Result, Storage, Tensor};
 
+pub use cat::{categorical_kl, onehot_sample, onehot_st};
 pub use conv::{conv2d, conv_transpose2d};
 pub use elu::{bias_elu, elu};
+pub use rnn::{gru_gates, layer_norm};
 
 // 0 = unread, 1 = off, 2 = on.
 static ENABLED: AtomicU8 = AtomicU8::new(0);
