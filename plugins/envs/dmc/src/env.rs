@@ -22,7 +22,7 @@ pub enum RenderMode {
     Fast,
 }
 
-/// The env's TOML configuration. Only `task` is required.
+/// The env's TOML configuration; every key is optional (`task` defaults to `walker_walk`).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DmcConfig {
@@ -54,7 +54,7 @@ pub struct DmcConfig {
 impl Default for DmcConfig {
     fn default() -> Self {
         Self {
-            task: String::new(),
+            task: "walker_walk".into(),
             seed: 0,
             image_size: 64,
             image_width: None,

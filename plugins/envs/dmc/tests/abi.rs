@@ -179,6 +179,18 @@ fn spec_and_an_episode_through_the_abi() {
 }
 
 #[test]
+fn empty_config_is_walker_walk_from_pixels() {
+    let p = Plugin::load();
+    let env = p.create("").unwrap();
+    let s = env.spec();
+    assert_eq!(
+        (s.action_dim, s.obs_height, s.obs_width, s.obs_channels),
+        (6, 64, 64, 3)
+    );
+    assert_eq!((s.state_dim, s.action_repeat, s.max_steps), (0, 2, 500));
+}
+
+#[test]
 fn reward_free_mode_reports_zero() {
     let p = Plugin::load();
     let mut env = p
@@ -206,7 +218,7 @@ fn unknown_task_and_bad_config_are_config_errors() {
         .unwrap();
     assert_eq!(code, RV_ERR_CONFIG);
     assert!(msg.contains("image_sise"), "{msg}");
-    let (code, _) = p.create("").err().unwrap();
+    let (code, _) = p.create("task = \"\"\n").err().unwrap();
     assert_eq!(code, RV_ERR_CONFIG);
     let (code, msg) = p
         .create("task = \"walker_walk\"\nimage_size = 0\nstate = false\n")
