@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
-"""dm_control side of the dmc env benchmark (run by `cargo run --release -p reverie-env-dmc
---example bench_env`, which interleaves it with the Rust measurements).
+"""dm_control side of the dmc env benchmark (run by `cargo bench -p reverie-env-dmc
+--bench env_step`, which interleaves it with the Rust measurements).
 
 Times URLB-equivalent agent steps: action_scale(-1, 1) over a float32 action spec, action repeat
 (rewards summed), flat state observations from `control.Environment`, and for pixel mode one

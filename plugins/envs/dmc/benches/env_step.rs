@@ -2,7 +2,7 @@
 //! the same run on the same machine with the same settings, interleaved (Rust, Python, Rust, ...)
 //! and reported as medians, with the render time split out.
 //!
-//! `cargo run --release -p reverie-env-dmc --example bench_env [-- --reps N]`
+//! `cargo bench -p reverie-env-dmc --bench env_step [-- --reps N]`
 //! needs the `.venv-dmc` of `scripts/record_dmc_fixture.py` (mujoco==3.17.0 dm-control==1.0.50).
 //!
 //! An agent step is `action_repeat` (2) control steps with one uniform random action, the summed
