@@ -9,7 +9,7 @@
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::math::{dispatch, exp_nonpos, ln_pos};
+use super::math::{self, dispatch, exp_nonpos, ln_pos, log_softmax_row};
 use super::{cpu_slice, from_vec, with_f32};
 
 #[inline(always)]
@@ -39,13 +39,11 @@ fn onehot_body(l: &[f32], u: &[f32], c: usize, out: &mut [f32]) {
 #[inline(always)]
 fn softmax_rows(l: &[f32], c: usize, p: &mut [f32]) {
     for (lr, pr) in l.chunks_exact(c).zip(p.chunks_exact_mut(c)) {
-        let m = lr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut s = 0.0f32;
+        let m = math::max(lr);
         for (o, &v) in pr.iter_mut().zip(lr) {
             *o = exp_nonpos(v - m);
-            s += *o;
         }
-        let inv = 1.0 / s;
+        let inv = 1.0 / math::sum(pr);
         for o in pr.iter_mut() {
             *o *= inv;
         }
@@ -56,7 +54,7 @@ fn softmax_rows(l: &[f32], c: usize, p: &mut [f32]) {
 fn st_bwd_body(l: &[f32], g: &[f32], c: usize, gl: &mut [f32]) {
     softmax_rows(l, c, gl);
     for (pr, gr) in gl.chunks_exact_mut(c).zip(g.chunks_exact(c)) {
-        let pg: f32 = pr.iter().zip(gr).map(|(p, g)| p * g).sum();
+        let pg = math::dot(pr, gr);
         for (p, &gg) in pr.iter_mut().zip(gr) {
             *p *= gg - pg;
         }
@@ -125,27 +123,27 @@ pub fn onehot_sample(logits: &Tensor, u: &Tensor) -> Result<Tensor> {
         .apply_op2_no_bwd(&u.contiguous()?, &OneHotStOp)
 }
 
-/// Per group: log-softmax of p and q into lp, lq; returns Σ over groups of KL.
+/// One group: log-softmax of p and q into lp, lq; returns KL(p ‖ q) of the group.
 #[inline(always)]
 fn kl_group(pr: &[f32], qr: &[f32], lp: &mut [f32], lq: &mut [f32]) -> f32 {
-    let lse = |r: &[f32], o: &mut [f32]| {
-        let m = r.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut s = 0.0f32;
-        for (oo, &v) in o.iter_mut().zip(r) {
-            *oo = v - m;
-            s += exp_nonpos(v - m);
+    lp.copy_from_slice(pr);
+    lq.copy_from_slice(qr);
+    log_softmax_row(lp);
+    log_softmax_row(lq);
+    let mut acc = [0.0f32; 16];
+    let (mut ca, mut cb) = (lp.chunks_exact(16), lq.chunks_exact(16));
+    for (a, b) in (&mut ca).zip(&mut cb) {
+        for ((s, &u), &v) in acc.iter_mut().zip(a).zip(b) {
+            *s += exp_nonpos(u) * (u - v);
         }
-        let ls = ln_pos(s);
-        for oo in o.iter_mut() {
-            *oo -= ls;
-        }
-    };
-    lse(pr, lp);
-    lse(qr, lq);
-    lp.iter()
-        .zip(lq.iter())
-        .map(|(&a, &b)| exp_nonpos(a) * (a - b))
-        .sum()
+    }
+    let r: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&u, &v)| exp_nonpos(u) * (u - v))
+        .sum();
+    r + acc.iter().sum::<f32>()
 }
 
 #[inline(always)]

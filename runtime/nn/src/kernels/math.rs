@@ -13,14 +13,17 @@ pub fn exp_nonpos(x: f32) -> f32 {
     const LN2_LO: f32 = 1.428_606_8e-6;
     const ROUND: f32 = 12_582_912.0; // 1.5 · 2^23: adding it rounds to an integer
     let x = x.max(-87.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // t's low mantissa bits hold n (t = 1.5·2^23 + n exactly), so 2^n is built with integer
+    // ops that vectorise (a float→int `as` cast is saturating and stays scalar).
     // n ∈ [−126, 0], so n + 127 is a valid biased exponent.
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    p * f32::from_bits(t.to_bits().wrapping_sub(0x4b40_0000 - 127) << 23)
 }
 
 /// ln(x) for finite x > 0 (normal range): x = m·2^e with m ∈ [√½, √2), ln m = 2·atanh(s) with
@@ -60,6 +63,82 @@ pub fn tanh(x: f32) -> f32 {
         t
     } else {
         -t
+    }
+}
+
+/// Lanes for the reductions below: float sums only vectorise with explicit partial sums.
+const LANES: usize = 16;
+
+/// Σ x, summed in 16 lanes.
+#[inline(always)]
+pub fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let mut ch = x.chunks_exact(LANES);
+    for c in &mut ch {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v;
+        }
+    }
+    ch.remainder().iter().sum::<f32>() + acc.iter().sum::<f32>()
+}
+
+/// max x (−∞ for an empty slice; NaNs are not propagated).
+#[inline(always)]
+pub fn max(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let mut ch = x.chunks_exact(LANES);
+    for c in &mut ch {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    let m = ch
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |a, &v| if v > a { v } else { a });
+    acc.iter().fold(m, |a, &v| if v > a { v } else { a })
+}
+
+/// Σ x·y, summed in 16 lanes.
+#[inline(always)]
+pub fn dot(x: &[f32], y: &[f32]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    let mut cx = x.chunks_exact(LANES);
+    let mut cy = y.chunks_exact(LANES);
+    for (a, b) in (&mut cx).zip(&mut cy) {
+        for ((s, &u), &v) in acc.iter_mut().zip(a).zip(b) {
+            *s += u * v;
+        }
+    }
+    let r: f32 = cx
+        .remainder()
+        .iter()
+        .zip(cy.remainder())
+        .map(|(u, v)| u * v)
+        .sum();
+    r + acc.iter().sum::<f32>()
+}
+
+/// x ← x − max x, then x ← x − ln Σ e^x: an in-place log-softmax of one row.
+#[inline(always)]
+pub fn log_softmax_row(x: &mut [f32]) {
+    let m = max(x);
+    let mut acc = [0.0f32; LANES];
+    let mut ch = x.chunks_exact_mut(LANES);
+    for c in &mut ch {
+        for (a, v) in acc.iter_mut().zip(c.iter_mut()) {
+            *v -= m;
+            *a += exp_nonpos(*v);
+        }
+    }
+    let mut s = acc.iter().sum::<f32>();
+    for v in ch.into_remainder() {
+        *v -= m;
+        s += exp_nonpos(*v);
+    }
+    let ls = ln_pos(s);
+    for v in x.iter_mut() {
+        *v -= ls;
     }
 }
 

@@ -9,15 +9,18 @@
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::math::{dispatch, sigmoid, tanh};
+use super::math::{self, dispatch, sigmoid, tanh};
 use super::{cpu_slice, from_vec, with_f32};
 
 #[inline(always)]
 fn ln_fwd_body(x: &[f32], g: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
     let n = g.len();
     for (xr, yr) in x.chunks_exact(n).zip(y.chunks_exact_mut(n)) {
-        let mean = xr.iter().sum::<f32>() / n as f32;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+        let mean = math::sum(xr) / n as f32;
+        for (o, &v) in yr.iter_mut().zip(xr) {
+            *o = v - mean;
+        }
+        let var = math::dot(yr, yr) / n as f32;
         let rstd = 1.0 / (var + eps).sqrt();
         for (((o, &v), &gg), &bb) in yr.iter_mut().zip(xr).zip(g).zip(b) {
             *o = (v - mean) * rstd * gg + bb;
@@ -43,8 +46,11 @@ fn ln_bwd_body(
         .zip(gy.chunks_exact(n))
         .zip(gx.chunks_exact_mut(n))
     {
-        let mean = xr.iter().sum::<f32>() * inv_n;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() * inv_n;
+        let mean = math::sum(xr) * inv_n;
+        for (o, &v) in gxr.iter_mut().zip(xr) {
+            *o = v - mean;
+        }
+        let var = math::dot(gxr, gxr) * inv_n;
         let rstd = 1.0 / (var + eps).sqrt();
         // gx = rstd·(ĝ − mean(ĝ) − x̂·mean(ĝ·x̂)), ĝ = gy·γ
         let mut s1 = 0.0f32;
