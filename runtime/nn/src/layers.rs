@@ -47,10 +47,15 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     } else {
         x.reshape((lead, inp))?
     };
-    let mut y = x2.matmul(w)?;
-    if let Some(b) = b {
-        y = y.broadcast_add(b)?;
-    }
+    let y = if kernels::applies(&x2) {
+        kernels::linear2d(&x2, w, b)?
+    } else {
+        let y = x2.matmul(w)?;
+        match b {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        }
+    };
     if dims.len() == 2 {
         Ok(y)
     } else {

@@ -56,6 +56,45 @@ pub fn sgemm(
     a: Mat<'_>,
     b: Mat<'_>,
 ) {
+    sgemm_with(m, n, k, dst, ld, accumulate, a, b, 1)
+}
+
+/// Minimum multiply-adds before [`sgemm_par`] splits a GEMM over threads.
+const PAR_MACS: usize = 1 << 22;
+
+/// As [`sgemm`], but large products run on rayon's pool (for callers that are not already
+/// inside a parallel loop).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_par(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    ld: usize,
+    accumulate: bool,
+    a: Mat<'_>,
+    b: Mat<'_>,
+) {
+    let t = if m * n * k >= PAR_MACS {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    sgemm_with(m, n, k, dst, ld, accumulate, a, b, t)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn sgemm_with(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    ld: usize,
+    accumulate: bool,
+    a: Mat<'_>,
+    b: Mat<'_>,
+    threads: usize,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -93,7 +132,11 @@ pub fn sgemm(
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
         )
     }
 }

@@ -9,6 +9,8 @@
 //!   with AVX-512 microkernels), bias fused, no input gradient for untracked inputs;
 //! - [`elu::elu`] and [`elu::bias_elu`]: vectorised ELU (and bias + ELU), forward and backward
 //!   in one pass each;
+//! - [`linear::linear2d`]: `x @ w (+ b)` whose backward skips the gradients of frozen weights
+//!   and untracked inputs (candle's matmul backward always computes both);
 //! - [`rnn::layer_norm`] and [`rnn::gru_gates`]: DreamerV2's LN-GRU cell as two fused ops;
 //! - [`cat::onehot_st`], [`cat::onehot_sample`], [`cat::categorical_kl`]: the 32×32 latents'
 //!   straight-through Gumbel-max sample and KL, one op each.
@@ -26,6 +28,7 @@ pub mod cat;
 pub mod conv;
 pub mod elu;
 pub mod gemm;
+pub mod linear;
 pub mod math;
 pub mod rnn;
 
@@ -36,6 +39,7 @@ use candle_core::{bail, CpuStorage, DType, Device, Layout, Result, Storage, Tens
 pub use cat::{categorical_kl, onehot_sample, onehot_st};
 pub use conv::{conv2d, conv_transpose2d};
 pub use elu::{bias_elu, elu};
+pub use linear::linear2d;
 pub use rnn::{gru_gates, layer_norm};
 
 // 0 = unread, 1 = off, 2 = on.

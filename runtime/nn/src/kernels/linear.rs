@@ -1,0 +1,209 @@
+//! `x @ w (+ b)` with w stored (in, out), as one candle op whose backward computes only the
+//! gradients that are needed.
+//!
+//! candle's `Matmul` backward always computes both products, so frozen weights (the world model
+//! and critic inside the actor's imagination loss) and untracked inputs still pay for a full
+//! GEMM each; a bias added with `broadcast_add` costs another op and a reduction node. Here:
+//! dx = gy·wᵀ only if x tracks a graph, dw = xᵀ·gy only if w does, db = column sums of gy.
+
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::gemm::{sgemm_par, Mat};
+use super::{cpu_slice, from_vec, with_f32};
+
+fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
+    match (x, w) {
+        (&[m, k], &[k2, n]) if k == k2 => Ok((m, k, n)),
+        _ => bail!("reverie linear: x {x:?} and w {w:?} must be (m, k) and (k, n)"),
+    }
+}
+
+fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize) -> Vec<f32> {
+    let mut y = vec![0.0f32; m * n];
+    if let Some(b) = b {
+        for row in y.chunks_exact_mut(n) {
+            row.copy_from_slice(b);
+        }
+    }
+    sgemm_par(
+        m,
+        n,
+        k,
+        &mut y,
+        n,
+        b.is_some(),
+        Mat::rm(x, k),
+        Mat::rm(w, n),
+    );
+    y
+}
+
+type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
+
+fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<Grads> {
+    let (m, k, n) = dims(x.dims(), w.dims())?;
+    let gy = gy.contiguous()?;
+    let dx = if x.track_op() {
+        let v = with_f32(w, |ws| {
+            with_f32(&gy, |gs| {
+                let mut dx = vec![0.0f32; m * k];
+                sgemm_par(m, k, n, &mut dx, k, false, Mat::rm(gs, n), Mat::t(ws, n));
+                dx
+            })
+        })??;
+        Some(from_vec(v, x.dims(), x)?)
+    } else {
+        None
+    };
+    let dw = if w.track_op() {
+        let v = with_f32(x, |xs| {
+            with_f32(&gy, |gs| {
+                let mut dw = vec![0.0f32; k * n];
+                sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
+                dw
+            })
+        })??;
+        Some(from_vec(v, w.dims(), w)?)
+    } else {
+        None
+    };
+    let db = match b {
+        Some(b) if b.track_op() => {
+            let v = with_f32(&gy, |gs| {
+                let mut s = vec![0.0f32; n];
+                for r in gs.chunks_exact(n) {
+                    for (a, &c) in s.iter_mut().zip(r) {
+                        *a += c;
+                    }
+                }
+                s
+            })?;
+            Some(from_vec(v, b.dims(), b)?)
+        }
+        _ => None,
+    };
+    Ok((dx, dw, db))
+}
+
+/// `x @ w` (x (m, k), w (k, n)).
+#[derive(Clone, Copy, Debug)]
+pub struct MatmulOp;
+
+impl CustomOp2 for MatmulOp {
+    fn name(&self) -> &'static str {
+        "reverie-linear"
+    }
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (m, k, n) = dims(lx.dims(), lw.dims())?;
+        let y = forward(cpu_slice(sx, lx)?, cpu_slice(sw, lw)?, None, m, k, n);
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = backward(x, w, None, gy)?;
+        Ok((dx, dw))
+    }
+}
+
+/// `x @ w + b` (b (n)).
+#[derive(Clone, Copy, Debug)]
+pub struct LinearOp;
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "reverie-linear-bias"
+    }
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (m, k, n) = dims(lx.dims(), lw.dims())?;
+        if lb.dims() != [n] {
+            bail!("reverie linear: bias {:?} for {n} outputs", lb.dims());
+        }
+        let b = cpu_slice(sb, lb)?;
+        let y = forward(cpu_slice(sx, lx)?, cpu_slice(sw, lw)?, Some(b), m, k, n);
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<Grads> {
+        backward(x, w, Some(b), gy)
+    }
+}
+
+/// `x @ w (+ b)` for a 2-D x and a (k, n) w.
+pub fn linear2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    match b {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp),
+        None => x.apply_op2(&w, MatmulOp),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::test_util::{assert_close, grads_of};
+    use crate::rng::Rng;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn kernels_linear_matches_candle_forward_and_backward() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(60);
+        for (m, k, n) in [(1, 1, 1), (16, 1030, 200), (7, 13, 5), (300, 65, 129)] {
+            let x = Var::from_tensor(&rng.normal_tensor((m, k), &dev)?)?;
+            let w = Var::from_tensor(&rng.normal_tensor((k, n), &dev)?)?;
+            let b = Var::from_tensor(&rng.normal_tensor(n, &dev)?)?;
+            let what = format!("{m}x{k}x{n}");
+            let r = rng.normal_tensor((m, n), &dev)?;
+            for bias in [false, true] {
+                let fast = linear2d(&x, &w, bias.then_some(b.as_tensor()))?;
+                let mut refr = x.matmul(&w)?;
+                if bias {
+                    refr = refr.broadcast_add(&b)?;
+                }
+                assert_close(&format!("{what} fwd"), &fast, &refr, 1e-5)?;
+                let gf = grads_of(&(fast * &r)?, &[&x, &w])?;
+                let gr = grads_of(&(refr * &r)?, &[&x, &w])?;
+                assert_close(&format!("{what} dx"), &gf[0], &gr[0], 1e-5)?;
+                assert_close(&format!("{what} dw"), &gf[1], &gr[1], 1e-5)?;
+            }
+            let gf = grads_of(&(linear2d(&x, &w, Some(&b))? * &r)?, &[&b])?;
+            let gr = grads_of(&(x.matmul(&w)?.broadcast_add(&b)? * &r)?, &[&b])?;
+            assert_close(&format!("{what} db"), &gf[0], &gr[0], 1e-5)?;
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn kernels_linear_skips_gradients_nobody_needs() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(61);
+        let x = Var::from_tensor(&rng.normal_tensor((4, 3), &dev)?)?;
+        let w = rng.normal_tensor((3, 2), &dev)?; // frozen
+        let g = linear2d(&x, &w, None)?.sum_all()?.backward()?;
+        assert!(g.get(&w).is_none() && g.get(&x).is_some());
+        let xd = rng.normal_tensor((4, 3), &dev)?;
+        let wv = Var::from_tensor(&w)?;
+        let g = linear2d(&xd, &wv, None)?.sum_all()?.backward()?;
+        assert!(g.get(&xd).is_none() && g.get(&wv).is_some());
+        Ok(())
+    }
+}
