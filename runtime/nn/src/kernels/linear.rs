@@ -5,6 +5,8 @@
 //! and critic inside the actor's imagination loss) and untracked inputs still pay for a full
 //! GEMM each; a bias added with `broadcast_add` costs another op and a reduction node. Here:
 //! dx = gy·wᵀ only if x tracks a graph, dw = xᵀ·gy only if w does, db = column sums of gy.
+//! Mostly-zero inputs (the one-hot latents: 32 of 1024 entries are 1) take a sparse path in the
+//! forward and in dw: a sum of the weight rows of the nonzeros.
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -18,6 +20,43 @@ fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
     }
 }
 
+/// Inputs with at most 1/SPARSE_FRACTION nonzeros take the sparse path: the features
+/// [stoch, deter] (32 + 200 of 1224 nonzero, 19%) too. Streaming a weight row per nonzero runs
+/// at about the GEMM's rate per multiply-add, so the saving is the skipped zeros.
+const SPARSE_FRACTION: usize = 4;
+
+/// The nonzeros of x row by row as (row start offsets, column indices), or None when x is
+/// dense. The RSSM's input [stoch, action] is 32 ones in 1030 columns: a Linear over it is a
+/// sum of 32 weight rows (plus 6 for the action), not a 1030-wide product.
+fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
+    if k < 64 {
+        return None;
+    }
+    let budget = m * k / SPARSE_FRACTION;
+    let mut starts = Vec::with_capacity(m + 1);
+    let mut cols = Vec::with_capacity(budget);
+    for row in x.chunks_exact(k) {
+        starts.push(cols.len());
+        for (j, &v) in row.iter().enumerate() {
+            if v != 0.0 {
+                cols.push(j as u32);
+            }
+        }
+        if cols.len() > budget {
+            return None;
+        }
+    }
+    starts.push(cols.len());
+    Some((starts, cols))
+}
+
+#[inline(always)]
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o += a * v;
+    }
+}
+
 fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize) -> Vec<f32> {
     let mut y = vec![0.0f32; m * n];
     if let Some(b) = b {
@@ -25,16 +64,17 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize
             row.copy_from_slice(b);
         }
     }
-    sgemm_par(
-        m,
-        n,
-        k,
-        &mut y,
-        n,
-        b.is_some(),
-        Mat::rm(x, k),
-        Mat::rm(w, n),
-    );
+    if let Some((starts, cols)) = sparsity(x, m, k) {
+        for (i, yr) in y.chunks_exact_mut(n).enumerate() {
+            for &j in &cols[starts[i]..starts[i + 1]] {
+                let j = j as usize;
+                axpy(yr, x[i * k + j], &w[j * n..(j + 1) * n]);
+            }
+        }
+        return y;
+    }
+    let acc = b.is_some();
+    sgemm_par(m, n, k, &mut y, n, acc, Mat::rm(x, k), Mat::rm(w, n));
     y
 }
 
@@ -59,7 +99,17 @@ fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<G
         let v = with_f32(x, |xs| {
             with_f32(&gy, |gs| {
                 let mut dw = vec![0.0f32; k * n];
-                sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
+                if let Some((starts, cols)) = sparsity(xs, m, k) {
+                    // dw[j] += x[i, j]·gy[i] over the nonzeros only.
+                    for (i, gr) in gs.chunks_exact(n).enumerate() {
+                        for &j in &cols[starts[i]..starts[i + 1]] {
+                            let j = j as usize;
+                            axpy(&mut dw[j * n..(j + 1) * n], xs[i * k + j], gr);
+                        }
+                    }
+                } else {
+                    sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
+                }
                 dw
             })
         })??;
@@ -167,11 +217,25 @@ mod tests {
     fn kernels_linear_matches_candle_forward_and_backward() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(60);
-        for (m, k, n) in [(1, 1, 1), (16, 1030, 200), (7, 13, 5), (300, 65, 129)] {
-            let x = Var::from_tensor(&rng.normal_tensor((m, k), &dev)?)?;
+        for (m, k, n, sparse) in [
+            (1, 1, 1, false),
+            (16, 1030, 200, false),
+            (7, 13, 5, false),
+            (300, 65, 129, false),
+            (16, 1030, 200, true),
+            (5, 70, 9, true),
+            (40, 1224, 400, true),
+        ] {
+            let mut x = rng.normal_tensor((m, k), &dev)?;
+            if sparse {
+                // Keep ~3% of the entries, as the one-hot latents.
+                let keep = rng.uniform_tensor((m, k), 0.0, 1.0, &dev)?.lt(0.03f32)?;
+                x = keep.where_cond(&x, &x.zeros_like()?)?;
+            }
+            let x = Var::from_tensor(&x)?;
             let w = Var::from_tensor(&rng.normal_tensor((k, n), &dev)?)?;
             let b = Var::from_tensor(&rng.normal_tensor(n, &dev)?)?;
-            let what = format!("{m}x{k}x{n}");
+            let what = format!("{m}x{k}x{n} sparse={sparse}");
             let r = rng.normal_tensor((m, n), &dev)?;
             for bias in [false, true] {
                 let fast = linear2d(&x, &w, bias.then_some(b.as_tensor()))?;
@@ -190,6 +254,17 @@ mod tests {
             assert_close(&format!("{what} db"), &gf[0], &gr[0], 1e-5)?;
         }
         Ok(())
+    }
+
+    #[test]
+    fn kernels_linear_detects_sparse_inputs() {
+        let mut x = vec![0.0f32; 3 * 100];
+        x[5] = 1.0;
+        x[100 + 99] = 2.0;
+        let (starts, cols) = sparsity(&x, 3, 100).expect("sparse");
+        assert_eq!(starts, vec![0, 1, 2, 2]);
+        assert_eq!(cols, vec![5, 99]);
+        assert!(sparsity(&[1.0f32; 300], 3, 100).is_none());
     }
 
     #[test]
