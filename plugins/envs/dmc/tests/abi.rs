@@ -370,3 +370,30 @@ fn save_and_load_through_the_abi() {
     assert_eq!(code, RV_ERR_STATE);
     assert!(msg.contains("dmc state"), "{msg}");
 }
+
+#[cfg(feature = "render")]
+#[test]
+fn pixel_envs_on_several_threads() {
+    // Each thread creates, uses and destroys its own instance (an instance stays on its thread:
+    // MjRenderer's GL context is bound to it). Same config and seed: same frames on every thread.
+    let frames: Vec<Vec<u8>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..3)
+            .map(|_| {
+                s.spawn(|| {
+                    let p = Plugin::load();
+                    let mut env = p
+                        .create("task = \"quadruped_stand\"\nseed = 2\nimage_size = 32\n")
+                        .unwrap();
+                    let mut px = vec![0u8; 32 * 32 * 3];
+                    env.reset(&mut px, &mut []).unwrap();
+                    for t in 0..4 {
+                        env.step(&[0.2 * t as f32; 12], &mut px, &mut []).unwrap();
+                    }
+                    px
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(frames.iter().all(|f| f == &frames[0]));
+}
