@@ -145,16 +145,11 @@ fn frames_match_dm_control() {
             "{}: first frame differs",
             task.name()
         );
+        // Render only the last frame (dm_control's was taken after the last step).
         for a in &fx.actions {
-            env.step(
-                a,
-                ObsOut {
-                    pixels: Some(&mut px),
-                    state: None,
-                },
-            )
-            .unwrap();
+            env.step(a, ObsOut::default()).unwrap();
         }
+        env.render_into(&mut px).unwrap();
         let (_, _, want) = common::read_png(&fx.frames.last);
         let (mad, psnr, frac) = common::frame_diff(&px, &want);
         eprintln!(
