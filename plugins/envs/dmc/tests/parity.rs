@@ -49,6 +49,11 @@ fn seeded_resets_equal_dm_control() {
                 "{} episode {ep}: qvel",
                 task.name()
             );
+            if ep == 0 {
+                // The fixture's replay started from this same first episode of the seed.
+                let e = common::max_rel_err(env.state_f64(), &fx.obs0);
+                assert!(e <= TOL, "{}: first observation off by {e:e}", task.name());
+            }
         }
     }
 }
