@@ -540,8 +540,50 @@ fn w4(a: &Args, mode: &str) -> Result<()> {
         mean.get(0)?.flatten_all()?.to_vec1::<f32>()
     };
     let mut r1 = rng.fork();
+    let mut r_check = r1.clone();
     let ts = bench(warm, reps, || plan(&mut r1).map(|_| ()))?;
     report(mode, "w4_plan", &tag, macs, &ts);
+    if mode == "fast" {
+        // The no-autograd planner (kernels::plan) on the same weights and random stream.
+        use reverie_nn::kernels::plan::{onehot_indices, ImagNet, MlpNet, PlanConfig, Planner};
+        let net = ImagNet::new(
+            &rssm.img_in,
+            &rssm.cell,
+            &rssm.img_out,
+            &rssm.img_dist,
+            S,
+            C,
+        )?;
+        let cfg = PlanConfig {
+            candidates: n,
+            horizon: h,
+            iterations: iters,
+            elites,
+            ..Default::default()
+        };
+        let mut p = Planner::new(net, MlpNet::new(&reward)?, MlpNet::new(&critic)?, cfg);
+        let d0 = deter0.flatten_all()?.to_vec1::<f32>()?;
+        let s0 = onehot_indices(&stoch0.flatten_all()?.to_vec1::<f32>()?, C);
+        let mut r_host = r_check.clone();
+        let want = plan(&mut r_check)?;
+        let got = p.plan(&d0, &s0, &mut r_host);
+        let diff = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        eprintln!("w4 host planner vs candle loop, same noise: max |Δ first action| = {diff:.2e}");
+        let mut r2 = rng.fork();
+        let ts = bench(warm, reps, || {
+            p.plan(&d0, &s0, &mut r2);
+            Ok(())
+        })?;
+        // Sparse one-hot Linears: img_in 38 of 1030 rows, the heads' first layer 32 + 200 of 1224.
+        let sparse_macs = iters as f64
+            * ((h * n) as f64 * (rssm.macs_img(deter, hidden) - ((STOCH - 32) * hidden) as f64)
+                + ((h + 1) * n) as f64 * (mlp_macs(fd, units, 1) - ((STOCH - 32) * units) as f64));
+        report(mode, "w4_plan_infer", &tag, sparse_macs, &ts);
+    }
     Ok(())
 }
 

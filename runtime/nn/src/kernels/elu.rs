@@ -17,7 +17,7 @@ const PAR_MIN: usize = 1 << 16;
 const PAR_CHUNK: usize = 1 << 14;
 
 #[inline(always)]
-fn elu1(v: f32) -> f32 {
+pub(crate) fn elu1(v: f32) -> f32 {
     let e = exp_nonpos(v.min(0.0)) - 1.0;
     if v > 0.0 {
         v

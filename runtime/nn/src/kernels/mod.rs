@@ -13,7 +13,9 @@
 //!   and untracked inputs (candle's matmul backward always computes both);
 //! - [`rnn::layer_norm`] and [`rnn::gru_gates`]: DreamerV2's LN-GRU cell as two fused ops;
 //! - [`cat::onehot_st`], [`cat::onehot_sample`], [`cat::categorical_kl`]: the 32×32 latents'
-//!   straight-through Gumbel-max sample and KL, one op each.
+//!   straight-through Gumbel-max sample and KL, one op each;
+//! - [`plan::Planner`]: a no-autograd MPPI planning loop on preallocated buffers, with the
+//!   one-hot latents kept as indices (sparse Linears).
 //!
 //! Every op is tested against candle's own ops on random shapes, forward and backward.
 //!
@@ -30,6 +32,7 @@ pub mod elu;
 pub mod gemm;
 pub mod linear;
 pub mod math;
+pub mod plan;
 pub mod rnn;
 
 use std::sync::atomic::{AtomicU8, Ordering};

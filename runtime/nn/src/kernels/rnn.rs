@@ -76,7 +76,7 @@ fn ln_bwd_body(
     }
 }
 
-dispatch!(fn ln_fwd(x: &[f32], g: &[f32], b: &[f32], eps: f32, y: &mut [f32]) => ln_fwd_body);
+dispatch!(pub(crate) fn ln_fwd(x: &[f32], g: &[f32], b: &[f32], eps: f32, y: &mut [f32]) => ln_fwd_body);
 dispatch!(fn ln_bwd(
     x: &[f32],
     g: &[f32],
@@ -218,7 +218,7 @@ fn gates_bwd_body(
     }
 }
 
-dispatch!(fn gates_fwd(p: &[f32], h: &[f32], n: usize, ub: f32, out: &mut [f32]) => gates_fwd_body);
+dispatch!(pub(crate) fn gates_fwd(p: &[f32], h: &[f32], n: usize, ub: f32, out: &mut [f32]) => gates_fwd_body);
 dispatch!(fn gates_bwd(
     p: &[f32],
     h: &[f32],

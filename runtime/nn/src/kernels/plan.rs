@@ -1,0 +1,565 @@
+//! An inference path with no autograd for Dyna-MPC-shaped planning (issue 5, item 4).
+//!
+//! [`Planner::plan`] runs MPPI / CEM over N candidate action sequences of horizon H: each
+//! iteration samples actions, rolls all N latents through the RSSM prior (LN-GRU + prior head +
+//! one-hot sample), scores them with the reward MLP on all H·N features plus γ^H·critic(last),
+//! and refits the action mean/std on the top-k elites with softmax weights. Everything works on
+//! buffers allocated once per shape (no allocation inside the loop), every Linear is one GEMM
+//! over all candidates, and the elementwise steps are fused (bias + ELU, LN, GRU gates).
+//!
+//! The stochastic state is never materialised: it is kept as the 32 class indices of its
+//! groups, so a Linear over [stoch, ·] is the sum of 32 weight rows plus a GEMM over the dense
+//! rest (img_in: 32 + 6 rows instead of 1030; the reward and critic's first layer: 32 rows + a
+//! 200-wide GEMM instead of 1224). That cuts the planner's multiply-adds by about 40%.
+
+use candle_core::{Result, Tensor};
+
+use super::elu::elu1;
+use super::gemm::{sgemm_par, Mat};
+use super::math::{dispatch, ln_pos};
+use super::rnn::{gates_fwd, ln_fwd};
+use crate::layers::{Linear, LnGru, Mlp};
+use crate::rng::Rng;
+
+fn host(t: &Tensor) -> Result<Vec<f32>> {
+    t.flatten_all()?.to_vec1::<f32>()
+}
+
+/// A Linear's weights on the host: w (k × n) row-major, b (n).
+#[derive(Clone, Debug)]
+pub struct Dense {
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+    pub k: usize,
+    pub n: usize,
+}
+
+impl Dense {
+    pub fn from_linear(l: &Linear) -> Result<Self> {
+        let (k, n) = l.w.dims2()?;
+        let b = match &l.b {
+            Some(b) => host(b)?,
+            None => vec![0.0; n],
+        };
+        Ok(Dense {
+            w: host(&l.w)?,
+            b,
+            k,
+            n,
+        })
+    }
+
+    /// out (m × n) = b + Σ_g w[g·classes + idx[i, g]]: the Linear over the one-hot block (the
+    /// first groups·classes input rows) given by its indices.
+    fn sparse_rows(&self, idx: &[u32], groups: usize, classes: usize, out: &mut [f32]) {
+        let n = self.n;
+        for (row, ids) in out.chunks_exact_mut(n).zip(idx.chunks_exact(groups)) {
+            row.copy_from_slice(&self.b);
+            for (g, &c) in ids.iter().enumerate() {
+                let j = g * classes + c as usize;
+                for (o, &v) in row.iter_mut().zip(&self.w[j * n..(j + 1) * n]) {
+                    *o += v;
+                }
+            }
+        }
+    }
+
+    /// out (m × n) += x (m × kk) · w[row0 .. row0 + kk].
+    fn gemm_rows(&self, x: &[f32], m: usize, row0: usize, kk: usize, out: &mut [f32]) {
+        let n = self.n;
+        let w = &self.w[row0 * n..(row0 + kk) * n];
+        sgemm_par(m, n, kk, out, n, true, Mat::rm(x, kk), Mat::rm(w, n));
+    }
+
+    /// out (m × n) = b + x (m × k) · w.
+    fn affine(&self, x: &[f32], m: usize, out: &mut [f32]) {
+        for row in out.chunks_exact_mut(self.n) {
+            row.copy_from_slice(&self.b);
+        }
+        self.gemm_rows(x, m, 0, self.k, out);
+    }
+}
+
+#[inline(always)]
+fn elu_inplace_body(x: &mut [f32]) {
+    for v in x.iter_mut() {
+        *v = elu1(*v);
+    }
+}
+dispatch!(fn elu_inplace(x: &mut [f32]) => elu_inplace_body);
+
+/// One-hot Gumbel-max sampling from logits (m × groups·classes) with uniforms u, to indices.
+#[inline(always)]
+fn sample_body(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) {
+    for ((lr, ur), o) in logits
+        .chunks_exact(classes)
+        .zip(u.chunks_exact(classes))
+        .zip(idx.iter_mut())
+    {
+        let mut best = f32::NEG_INFINITY;
+        let mut arg = 0u32;
+        for (i, (&l, &uv)) in lr.iter().zip(ur).enumerate() {
+            let uv = uv.clamp(1e-6, 1.0 - 1e-6);
+            let v = l - ln_pos(-ln_pos(uv));
+            if v > best {
+                best = v;
+                arg = i as u32;
+            }
+        }
+        *o = arg;
+    }
+}
+dispatch!(fn sample_idx(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) => sample_body);
+
+/// The RSSM prior step and the heads on the host.
+#[derive(Clone, Debug)]
+pub struct ImagNet {
+    pub img_in: Dense,
+    pub gru: Dense,
+    pub ln_g: Vec<f32>,
+    pub ln_b: Vec<f32>,
+    pub ln_eps: f32,
+    pub update_bias: f32,
+    pub img_out: Dense,
+    pub img_dist: Dense,
+    pub groups: usize,
+    pub classes: usize,
+    pub deter: usize,
+    pub hidden: usize,
+    pub action: usize,
+}
+
+impl ImagNet {
+    pub fn new(
+        img_in: &Linear,
+        cell: &LnGru,
+        img_out: &Linear,
+        img_dist: &Linear,
+        groups: usize,
+        classes: usize,
+    ) -> Result<Self> {
+        let img_in = Dense::from_linear(img_in)?;
+        let hidden = img_in.n;
+        let deter = cell.size;
+        Ok(ImagNet {
+            action: img_in.k - groups * classes,
+            img_in,
+            gru: Dense::from_linear(&cell.lin)?,
+            ln_g: host(&cell.ln.gamma)?,
+            ln_b: host(&cell.ln.beta)?,
+            ln_eps: cell.ln.eps as f32,
+            update_bias: cell.update_bias as f32,
+            img_out: Dense::from_linear(img_out)?,
+            img_dist: Dense::from_linear(img_dist)?,
+            groups,
+            classes,
+            deter,
+            hidden,
+        })
+    }
+}
+
+/// An MLP (ELU hidden layers, linear output) on the host.
+#[derive(Clone, Debug)]
+pub struct MlpNet {
+    pub layers: Vec<Dense>,
+    pub out: Dense,
+}
+
+impl MlpNet {
+    pub fn new(m: &Mlp) -> Result<Self> {
+        let layers = m
+            .layers
+            .iter()
+            .map(Dense::from_linear)
+            .collect::<Result<Vec<_>>>()?;
+        let out = Dense::from_linear(m.out.as_ref().expect("an MLP head with an output layer"))?;
+        Ok(MlpNet { layers, out })
+    }
+
+    /// out (m) for features [one-hot(idx), deter]; h1, h2 scratch (m × units).
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &self,
+        idx: &[u32],
+        deter: &[f32],
+        m: usize,
+        net: &ImagNet,
+        h1: &mut [f32],
+        h2: &mut [f32],
+        out: &mut [f32],
+    ) {
+        let first = &self.layers[0];
+        let u = first.n;
+        let (h1, h2) = (&mut h1[..m * u], &mut h2[..m * u]);
+        first.sparse_rows(idx, net.groups, net.classes, h1);
+        first.gemm_rows(deter, m, net.groups * net.classes, net.deter, h1);
+        elu_inplace(h1);
+        let (mut a, mut b) = (h1, h2);
+        for l in &self.layers[1..] {
+            l.affine(a, m, b);
+            elu_inplace(b);
+            std::mem::swap(&mut a, &mut b);
+        }
+        // Output width 1: a dot product per row.
+        let o = &self.out;
+        for (i, r) in out.iter_mut().enumerate().take(m) {
+            let row = &a[i * o.k..(i + 1) * o.k];
+            *r = o.b[0] + super::math::dot(row, &o.w[..o.k]);
+        }
+    }
+}
+
+/// MPPI settings (reference/candle.md §2 W4; the Dyna-MPC planner's defaults).
+#[derive(Clone, Debug)]
+pub struct PlanConfig {
+    pub candidates: usize,
+    pub horizon: usize,
+    pub iterations: usize,
+    pub elites: usize,
+    pub temperature: f32,
+    pub momentum: f32,
+    pub min_std: f32,
+    pub max_std: f32,
+    pub gamma: f32,
+}
+
+impl Default for PlanConfig {
+    fn default() -> Self {
+        PlanConfig {
+            candidates: 512,
+            horizon: 5,
+            iterations: 12,
+            elites: 64,
+            temperature: 0.5,
+            momentum: 0.1,
+            min_std: 0.05,
+            max_std: 2.0,
+            gamma: 0.99,
+        }
+    }
+}
+
+/// The planner with its buffers (sized for one config).
+pub struct Planner {
+    pub net: ImagNet,
+    pub reward: MlpNet,
+    pub critic: MlpNet,
+    pub cfg: PlanConfig,
+    acts: Vec<f32>,
+    idx: Vec<u32>,
+    deters: Vec<f32>,
+    x: Vec<f32>,
+    parts: Vec<f32>,
+    normed: Vec<f32>,
+    y: Vec<f32>,
+    logits: Vec<f32>,
+    u: Vec<f32>,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+    r: Vec<f32>,
+    v: Vec<f32>,
+    ret: Vec<f32>,
+    order: Vec<usize>,
+}
+
+impl Planner {
+    pub fn new(net: ImagNet, reward: MlpNet, critic: MlpNet, cfg: PlanConfig) -> Self {
+        let (n, h) = (cfg.candidates, cfg.horizon);
+        let units = reward.layers[0].n.max(critic.layers[0].n);
+        let stoch = net.groups * net.classes;
+        Planner {
+            acts: vec![0.0; h * n * net.action],
+            idx: vec![0; (h + 1) * n * net.groups],
+            deters: vec![0.0; (h + 1) * n * net.deter],
+            x: vec![0.0; n * net.hidden],
+            parts: vec![0.0; n * 3 * net.deter],
+            normed: vec![0.0; n * 3 * net.deter],
+            y: vec![0.0; n * net.img_out.n],
+            logits: vec![0.0; n * stoch],
+            u: vec![0.0; n * stoch],
+            h1: vec![0.0; h * n * units],
+            h2: vec![0.0; h * n * units],
+            r: vec![0.0; h * n],
+            v: vec![0.0; n],
+            ret: vec![0.0; n],
+            order: (0..n).collect(),
+            net,
+            reward,
+            critic,
+            cfg,
+        }
+    }
+
+    /// One planning call from the state (deter (D), stoch indices (groups)); returns the
+    /// first action of the final mean (A).
+    pub fn plan(&mut self, deter0: &[f32], stoch0: &[u32], rng: &mut Rng) -> Vec<f32> {
+        let c = self.cfg.clone();
+        let (n, h, a) = (c.candidates, c.horizon, self.net.action);
+        let (d, g) = (self.net.deter, self.net.groups);
+        let mut mean = vec![0.0f32; h * a];
+        let mut std = vec![1.0f32; h * a];
+        for i in 0..n {
+            self.deters[i * d..(i + 1) * d].copy_from_slice(deter0);
+            self.idx[i * g..(i + 1) * g].copy_from_slice(stoch0);
+        }
+        let disc: Vec<f32> = (0..h).map(|t| c.gamma.powi(t as i32)).collect();
+        for _ in 0..c.iterations {
+            for t in 0..h {
+                for i in 0..n {
+                    for j in 0..a {
+                        let e = rng.normal();
+                        let v = mean[t * a + j] + std[t * a + j] * e;
+                        self.acts[(t * n + i) * a + j] = v.clamp(-1.0, 1.0);
+                    }
+                }
+            }
+            for t in 0..h {
+                self.step(t, rng);
+            }
+            // Rewards of the H·N states after each step, critic of the last.
+            self.reward.run(
+                &self.idx[n * g..(h + 1) * n * g],
+                &self.deters[n * d..(h + 1) * n * d],
+                h * n,
+                &self.net,
+                &mut self.h1,
+                &mut self.h2,
+                &mut self.r,
+            );
+            self.critic.run(
+                &self.idx[h * n * g..(h + 1) * n * g],
+                &self.deters[h * n * d..(h + 1) * n * d],
+                n,
+                &self.net,
+                &mut self.h1,
+                &mut self.h2,
+                &mut self.v,
+            );
+            let gh = c.gamma.powi(h as i32);
+            for i in 0..n {
+                let mut s = gh * self.v[i];
+                for (t, &dt) in disc.iter().enumerate() {
+                    s += dt * self.r[t * n + i];
+                }
+                self.ret[i] = s;
+            }
+            // Top-k elites and their softmax weights.
+            let ret = &self.ret;
+            let k = c.elites.min(n);
+            self.order.iter_mut().enumerate().for_each(|(i, o)| *o = i);
+            self.order
+                .select_nth_unstable_by(k - 1, |&x, &y| ret[y].total_cmp(&ret[x]));
+            let el = &self.order[..k];
+            let gmax = el.iter().map(|&i| ret[i]).fold(f32::NEG_INFINITY, f32::max);
+            let mut w: Vec<f32> = el
+                .iter()
+                .map(|&i| (c.temperature * (ret[i] - gmax)).exp())
+                .collect();
+            let ws: f32 = w.iter().sum();
+            w.iter_mut().for_each(|x| *x /= ws);
+            for t in 0..h {
+                for j in 0..a {
+                    let at = |e: usize| self.acts[(t * n + e) * a + j];
+                    let m: f32 = el.iter().zip(&w).map(|(&e, &we)| we * at(e)).sum();
+                    let var: f32 = el
+                        .iter()
+                        .zip(&w)
+                        .map(|(&e, &we)| we * (at(e) - m) * (at(e) - m))
+                        .sum();
+                    let q = t * a + j;
+                    mean[q] = c.momentum * mean[q] + (1.0 - c.momentum) * m;
+                    std[q] = var.sqrt().clamp(c.min_std, c.max_std);
+                }
+            }
+        }
+        mean[..a].to_vec()
+    }
+
+    /// Prior step t for all candidates: state slot t → slot t + 1.
+    fn step(&mut self, t: usize, rng: &mut Rng) {
+        let net = &self.net;
+        let (n, a) = (self.cfg.candidates, net.action);
+        let (d, g, cl, hid) = (net.deter, net.groups, net.classes, net.hidden);
+        let stoch = g * cl;
+        let (prev, next) = self.deters.split_at_mut((t + 1) * n * d);
+        let prev = &prev[t * n * d..];
+        let next = &mut next[..n * d];
+        // x = ELU(img_in([stoch, action])): 32 weight rows + the action rows.
+        net.img_in
+            .sparse_rows(&self.idx[t * n * g..(t + 1) * n * g], g, cl, &mut self.x);
+        let acts = &self.acts[t * n * a..(t + 1) * n * a];
+        net.img_in.gemm_rows(acts, n, stoch, a, &mut self.x);
+        elu_inplace(&mut self.x);
+        // parts = LN([x, h] @ W + b): two GEMMs instead of a concatenation.
+        for row in self.parts.chunks_exact_mut(3 * d) {
+            row.copy_from_slice(&net.gru.b);
+        }
+        net.gru.gemm_rows(&self.x, n, 0, hid, &mut self.parts);
+        net.gru.gemm_rows(prev, n, hid, d, &mut self.parts);
+        ln_fwd(
+            &self.parts,
+            &net.ln_g,
+            &net.ln_b,
+            net.ln_eps,
+            &mut self.normed,
+        );
+        gates_fwd(&self.normed, prev, d, net.update_bias, next);
+        // Prior logits and the one-hot sample (as indices).
+        net.img_out.affine(next, n, &mut self.y);
+        elu_inplace(&mut self.y);
+        net.img_dist.affine(&self.y, n, &mut self.logits);
+        for v in self.u.iter_mut() {
+            *v = rng.uniform();
+        }
+        sample_idx(
+            &self.logits,
+            &self.u,
+            cl,
+            &mut self.idx[(t + 1) * n * g..(t + 2) * n * g],
+        );
+    }
+}
+
+/// The class index of each group of a one-hot vector (groups × classes).
+pub fn onehot_indices(onehot: &[f32], classes: usize) -> Vec<u32> {
+    onehot
+        .chunks_exact(classes)
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .fold((0usize, f32::NEG_INFINITY), |b, (i, &v)| {
+                    if v > b.1 {
+                        (i, v)
+                    } else {
+                        b
+                    }
+                })
+                .0 as u32
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dist::onehot_sample;
+    use crate::params::{ParamStore, Vb};
+    use candle_core::{Device, D};
+
+    /// The host rollout equals the candle layers' img_step and heads on the same noise.
+    #[test]
+    fn kernels_planner_step_and_heads_match_the_candle_layers() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(70);
+        let mut store = ParamStore::new();
+        let (g, cl, d, hid, a, units, n) = (4, 5, 7, 6, 3, 9, 11);
+        let mut vb = Vb::trainable(&mut store, &mut rng, &dev);
+        let img_in = Linear::new(&mut vb.pp("i"), g * cl + a, hid, true)?;
+        let cell = LnGru::new(&mut vb.pp("c"), hid, d, 1e-3)?;
+        let img_out = Linear::new(&mut vb.pp("o"), d, hid, true)?;
+        let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
+        let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, units, 3, Some(1))?;
+        let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
+        let cfg = PlanConfig {
+            candidates: n,
+            horizon: 1,
+            iterations: 1,
+            elites: 3,
+            ..Default::default()
+        };
+        let mut p = Planner::new(
+            net.clone(),
+            MlpNet::new(&reward)?,
+            MlpNet::new(&reward)?,
+            cfg,
+        );
+        // Random start states per candidate and random actions.
+        let stoch_l = rng.normal_tensor((n, g, cl), &dev)?;
+        let stoch_u = rng.uniform_tensor((n, g, cl), 0.0, 1.0, &dev)?;
+        let stoch = onehot_sample(&stoch_l, &stoch_u)?.reshape((n, g * cl))?;
+        let deter = rng.normal_tensor((n, d), &dev)?;
+        let act = rng.uniform_tensor((n, a), -1.0, 1.0, &dev)?;
+        p.idx[..n * g].copy_from_slice(&onehot_indices(&host(&stoch)?, cl));
+        p.deters[..n * d].copy_from_slice(&host(&deter)?);
+        p.acts[..n * a].copy_from_slice(&host(&act)?);
+        let mut r1 = Rng::new(5);
+        p.step(0, &mut r1);
+        // candle: the same step with the layers.
+        let x = crate::layers::elu(&img_in.forward(&Tensor::cat(&[&stoch, &act], 1)?)?)?;
+        let h = cell.forward(&x, &deter)?;
+        let y = crate::layers::elu(&img_out.forward(&h)?)?;
+        let logits = img_dist.forward(&y)?.reshape((n, g, cl))?;
+        let mut r2 = Rng::new(5);
+        let u = r2.uniform_tensor((n, g, cl), 0.0, 1.0, &dev)?;
+        let s = onehot_sample(&logits, &u)?;
+        let want_h = host(&h)?;
+        let got_h = &p.deters[n * d..2 * n * d];
+        for (x, y) in got_h.iter().zip(&want_h) {
+            assert!((x - y).abs() < 1e-5, "deter {x} vs {y}");
+        }
+        let want_idx: Vec<u32> = host(&s.argmax(D::Minus1)?.to_dtype(candle_core::DType::F32)?)?
+            .iter()
+            .map(|&v| v as u32)
+            .collect();
+        assert_eq!(&p.idx[n * g..2 * n * g], want_idx.as_slice());
+        // Reward head on [one-hot, deter] of the new state.
+        let feat = Tensor::cat(&[&s.reshape((n, g * cl))?, &h], 1)?;
+        let want_r = host(&reward.forward(&feat)?)?;
+        let mut out = vec![0.0f32; n];
+        let (mut h1, mut h2) = (vec![0.0; n * units], vec![0.0; n * units]);
+        p.reward.run(
+            &p.idx[n * g..2 * n * g],
+            &p.deters[n * d..2 * n * d],
+            n,
+            &p.net,
+            &mut h1,
+            &mut h2,
+            &mut out,
+        );
+        for (x, y) in out.iter().zip(&want_r) {
+            assert!((x - y).abs() < 1e-5, "reward {x} vs {y}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn kernels_planner_is_deterministic_and_bounded() -> Result<()> {
+        // The planner returns a finite action in [-1, 1] of the right size, the same for the
+        // same seed. (Equality with the candle planning loop is checked by the w4 bench.)
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(71);
+        let mut store = ParamStore::new();
+        let (g, cl, d, hid, a) = (2, 3, 5, 4, 2);
+        let mut vb = Vb::trainable(&mut store, &mut rng, &dev);
+        let img_in = Linear::new(&mut vb.pp("i"), g * cl + a, hid, true)?;
+        let cell = LnGru::new(&mut vb.pp("c"), hid, d, 1e-3)?;
+        let img_out = Linear::new(&mut vb.pp("o"), d, hid, true)?;
+        let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
+        let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, 8, 2, Some(1))?;
+        let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
+        let cfg = PlanConfig {
+            candidates: 40,
+            horizon: 3,
+            iterations: 4,
+            elites: 8,
+            ..Default::default()
+        };
+        let mk = || -> Result<Planner> {
+            Ok(Planner::new(
+                net.clone(),
+                MlpNet::new(&reward)?,
+                MlpNet::new(&reward)?,
+                cfg.clone(),
+            ))
+        };
+        let deter0 = vec![0.1f32; d];
+        let stoch0 = vec![1u32, 2];
+        let a1 = mk()?.plan(&deter0, &stoch0, &mut Rng::new(3));
+        let a2 = mk()?.plan(&deter0, &stoch0, &mut Rng::new(3));
+        assert_eq!(a1.len(), a);
+        assert_eq!(a1, a2);
+        assert!(a1.iter().all(|v| v.is_finite() && v.abs() <= 1.0));
+        Ok(())
+    }
+}
