@@ -29,7 +29,7 @@ const SPARSE_FRACTION: usize = 4;
 /// dense. The RSSM's input [stoch, action] is 32 ones in 1030 columns: a Linear over it is a
 /// sum of 32 weight rows (plus 6 for the action), not a 1030-wide product.
 fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
-    if k < 64 {
+    if k < 64 || !super::sparse_enabled() {
         return None;
     }
     let budget = m * k / SPARSE_FRACTION;

@@ -60,6 +60,26 @@ pub fn enabled() -> bool {
     }
 }
 
+static SPARSE: AtomicU8 = AtomicU8::new(0);
+
+/// Whether the Linear op takes its sparse path for mostly-zero inputs (default: yes, unless
+/// `REVERIE_SPARSE=0`); for measuring what the sparse path buys.
+pub fn sparse_enabled() -> bool {
+    match SPARSE.load(Ordering::Relaxed) {
+        0 => {
+            let on = std::env::var("REVERIE_SPARSE").map_or(true, |v| v != "0");
+            SPARSE.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+            on
+        }
+        v => v == 2,
+    }
+}
+
+/// Switches the Linear op's sparse path on or off.
+pub fn set_sparse(on: bool) {
+    SPARSE.store(if on { 2 } else { 1 }, Ordering::Relaxed);
+}
+
 /// Switches the layer functions between these kernels and candle's reference ops.
 pub fn set_enabled(on: bool) {
     ENABLED.store(if on { 2 } else { 1 }, Ordering::Relaxed);
