@@ -183,3 +183,175 @@ mod tests {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Skinny products (m ≤ SKINNY_M rows, e.g. the RSSM's batch of 16): the packing and dispatch of
+// a general GEMM cost more than the arithmetic here (reference/candle.md §6.6: the gemm crate
+// spends ~20% of the W2 forward in `imp_fastcall`). These kernels read the weight in place,
+// four rows at a time with a 4×64 accumulator tile that stays in registers.
+
+/// Products with at most this many rows take the skinny kernels.
+pub const SKINNY_M: usize = 32;
+const TILE: usize = 64;
+
+#[inline(always)]
+fn skinny_nn_body(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], y: &mut [f32]) {
+    assert!(x.len() >= m * k && w.len() >= k * n && y.len() >= m * n);
+    let mut i0 = 0;
+    while i0 < m {
+        let rb = (m - i0).min(4);
+        let mut j0 = 0;
+        while j0 < n {
+            let cw = (n - j0).min(TILE);
+            if rb == 4 && cw == TILE {
+                let mut acc = [[0.0f32; TILE]; 4];
+                for p in 0..k {
+                    let wr: &[f32; TILE] = w[p * n + j0..p * n + j0 + TILE].try_into().unwrap();
+                    for (r, a) in acc.iter_mut().enumerate() {
+                        let xv = x[(i0 + r) * k + p];
+                        for (s, &v) in a.iter_mut().zip(wr) {
+                            *s += xv * v;
+                        }
+                    }
+                }
+                for (r, a) in acc.iter().enumerate() {
+                    let yr = &mut y[(i0 + r) * n + j0..(i0 + r) * n + j0 + TILE];
+                    for (o, &v) in yr.iter_mut().zip(a) {
+                        *o += v;
+                    }
+                }
+            } else {
+                for r in 0..rb {
+                    let yr = &mut y[(i0 + r) * n + j0..(i0 + r) * n + j0 + cw];
+                    for p in 0..k {
+                        let xv = x[(i0 + r) * k + p];
+                        for (o, &v) in yr.iter_mut().zip(&w[p * n + j0..p * n + j0 + cw]) {
+                            *o += xv * v;
+                        }
+                    }
+                }
+            }
+            j0 += TILE;
+        }
+        i0 += 4;
+    }
+}
+
+/// dx (m × k) = g (m × n) · wᵀ with w (k × n).
+#[inline(always)]
+fn skinny_nt_body(m: usize, k: usize, n: usize, g: &[f32], w: &[f32], dx: &mut [f32]) {
+    assert!(g.len() >= m * n && w.len() >= k * n && dx.len() >= m * k);
+    const L: usize = 16;
+    let full = n / L * L;
+    let mut i0 = 0;
+    while i0 < m {
+        let rb = (m - i0).min(4);
+        for p in 0..k {
+            let wr = &w[p * n..(p + 1) * n];
+            let mut acc = [[0.0f32; L]; 4];
+            for c in (0..full).step_by(L) {
+                let wc: &[f32; L] = wr[c..c + L].try_into().unwrap();
+                for (r, a) in acc.iter_mut().enumerate().take(rb) {
+                    let gc = &g[(i0 + r) * n + c..(i0 + r) * n + c + L];
+                    for ((s, &u), &v) in a.iter_mut().zip(gc).zip(wc) {
+                        *s += u * v;
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate().take(rb) {
+                let gr = &g[(i0 + r) * n..(i0 + r + 1) * n];
+                let tail: f32 = gr[full..].iter().zip(&wr[full..]).map(|(u, v)| u * v).sum();
+                dx[(i0 + r) * k + p] = a.iter().sum::<f32>() + tail;
+            }
+        }
+        i0 += 4;
+    }
+}
+
+/// dw (k × n) = xᵀ (k × m) · g (m × n).
+#[inline(always)]
+fn skinny_tn_body(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], dw: &mut [f32]) {
+    assert!(x.len() >= m * k && g.len() >= m * n && dw.len() >= k * n);
+    for p in 0..k {
+        let mut j0 = 0;
+        while j0 < n {
+            let cw = (n - j0).min(TILE);
+            let out = &mut dw[p * n + j0..p * n + j0 + cw];
+            if cw == TILE {
+                let mut acc = [0.0f32; TILE];
+                for i in 0..m {
+                    let xv = x[i * k + p];
+                    let gr: &[f32; TILE] = g[i * n + j0..i * n + j0 + TILE].try_into().unwrap();
+                    for (s, &v) in acc.iter_mut().zip(gr) {
+                        *s += xv * v;
+                    }
+                }
+                out.copy_from_slice(&acc);
+            } else {
+                out.fill(0.0);
+                for i in 0..m {
+                    let xv = x[i * k + p];
+                    for (o, &v) in out.iter_mut().zip(&g[i * n + j0..i * n + j0 + cw]) {
+                        *o += xv * v;
+                    }
+                }
+            }
+            j0 += TILE;
+        }
+    }
+}
+
+crate::kernels::math::dispatch!(
+    pub fn skinny_nn(m: usize, k: usize, n: usize, x: &[f32], w: &[f32], y: &mut [f32]) => skinny_nn_body
+);
+crate::kernels::math::dispatch!(
+    pub fn skinny_nt(m: usize, k: usize, n: usize, g: &[f32], w: &[f32], dx: &mut [f32]) => skinny_nt_body
+);
+crate::kernels::math::dispatch!(
+    pub fn skinny_tn(m: usize, k: usize, n: usize, x: &[f32], g: &[f32], dw: &mut [f32]) => skinny_tn_body
+);
+
+#[cfg(test)]
+mod skinny_tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    #[test]
+    fn kernels_skinny_products_match_sgemm() {
+        let mut rng = Rng::new(12);
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (3, 7, 65),
+            (4, 64, 64),
+            (5, 33, 130),
+            (16, 1030, 200),
+        ] {
+            let x = rng.normal_vec(m * k);
+            let w = rng.normal_vec(k * n);
+            let g = rng.normal_vec(m * n);
+            let close = |a: &[f32], b: &[f32], what: &str| {
+                for (u, v) in a.iter().zip(b) {
+                    assert!(
+                        (u - v).abs() < 1e-3 * (1.0 + v.abs()),
+                        "{what} {m}x{k}x{n}: {u} vs {v}"
+                    );
+                }
+            };
+            let mut y = vec![0.5f32; m * n];
+            let mut want = vec![0.5f32; m * n];
+            skinny_nn(m, k, n, &x, &w, &mut y);
+            sgemm(m, n, k, &mut want, n, true, Mat::rm(&x, k), Mat::rm(&w, n));
+            close(&y, &want, "nn");
+            let mut dx = vec![9.0f32; m * k];
+            let mut want = vec![0.0f32; m * k];
+            skinny_nt(m, k, n, &g, &w, &mut dx);
+            sgemm(m, k, n, &mut want, k, false, Mat::rm(&g, n), Mat::t(&w, n));
+            close(&dx, &want, "nt");
+            let mut dw = vec![9.0f32; k * n];
+            let mut want = vec![0.0f32; k * n];
+            skinny_tn(m, k, n, &x, &g, &mut dw);
+            sgemm(k, n, m, &mut want, n, false, Mat::t(&x, k), Mat::rm(&g, n));
+            close(&dw, &want, "tn");
+        }
+    }
+}
