@@ -362,7 +362,8 @@ impl Trainer {
         Ok(())
     }
 
-    fn evaluate(&mut self) -> Result<f64> {
+    /// Mean return of `num_eval_episodes` episodes with the actor mean on a fresh env instance.
+    pub fn evaluate(&mut self) -> Result<f64> {
         let n = self.cfg.train.num_eval_episodes.max(1);
         let mut table: toml::Table = toml::from_str(&self.env_cfg)?;
         let seed = self.cfg.train.seed.wrapping_add(7919 * (self.st.evals + 1));
