@@ -476,6 +476,10 @@ impl DmcEnv {
                     p.len()
                 )));
             }
+            #[cfg(feature = "render")]
+            if let Some(r) = &self.renderer {
+                r.check_thread()?;
+            }
         }
         Ok(())
     }

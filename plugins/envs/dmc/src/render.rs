@@ -12,6 +12,8 @@ pub struct FrameRenderer {
     inner: MjRenderer,
     width: usize,
     height: usize,
+    /// The GL context is current on the thread that created it; EGL refuses it elsewhere.
+    thread: std::thread::ThreadId,
 }
 
 impl std::fmt::Debug for FrameRenderer {
@@ -46,7 +48,20 @@ impl FrameRenderer {
             inner,
             width: width as usize,
             height: height as usize,
+            thread: std::thread::current().id(),
         })
+    }
+
+    /// Fails unless called on the thread that created the renderer.
+    pub fn check_thread(&self) -> Result<(), DmcError> {
+        if std::thread::current().id() != self.thread {
+            return Err(DmcError::Renderer(
+                "this env was created on another thread: an env with pixels must be reset and \
+                 stepped on the thread that created it (its OpenGL context is bound there)"
+                    .into(),
+            ));
+        }
+        Ok(())
     }
 
     /// Bytes in one frame (H × W × 3).
@@ -67,6 +82,7 @@ impl FrameRenderer {
                 self.frame_len()
             )));
         }
+        self.check_thread()?;
         self.inner
             .sync_data(data)
             .map_err(|e| DmcError::Renderer(format!("scene update failed: {e}")))?;

@@ -397,3 +397,25 @@ fn pixel_envs_on_several_threads() {
     });
     assert!(frames.iter().all(|f| f == &frames[0]));
 }
+
+#[cfg(feature = "render")]
+#[test]
+fn pixel_env_used_from_another_thread_is_a_clear_error() {
+    struct Moved(Instance<'static>);
+    // SAFETY (test): the instance is used by one thread at a time, as the ABI requires; this
+    // checks what the plugin says when that thread is not the one that created it.
+    unsafe impl Send for Moved {}
+    let p: &'static Plugin = Box::leak(Box::new(Plugin::load()));
+    let mut env = Moved(p.create("task = \"walker_run\"\n").unwrap());
+    let mut px = vec![0u8; 64 * 64 * 3];
+    env.0.reset(&mut px, &mut []).unwrap();
+    let (code, msg) = std::thread::spawn(move || {
+        let mut env = env;
+        let mut px = vec![0u8; 64 * 64 * 3];
+        env.0.step(&[0.0; 6], &mut px, &mut []).unwrap_err()
+    })
+    .join()
+    .unwrap();
+    assert_eq!(code, RV_ERR_IO);
+    assert!(msg.contains("thread that created it"), "{msg}");
+}
