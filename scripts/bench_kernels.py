@@ -7,7 +7,7 @@ For each round, thread count and workload it runs, one after another: the PyTorc
 per-run medians as a Markdown table (torch ms, candle ms, reverie ms, ratios) plus every raw
 JSON line to stderr.
 
-    python3 scripts/bench_kernels.py --rounds 3 --threads 1,2 --only w1,w2,w3,w4
+    python3 scripts/bench_kernels.py --rounds 3 --ref-rounds 1 --threads 1,2 --only w1,w2,w3,w4,wm
 
 Needs a release build of the bench (`cargo bench -p reverie-nn --bench kernels --no-run`) and a
 Python with torch (default `.venv-bench/bin/python`, or $TORCH_PYTHON).
@@ -19,8 +19,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TORCH_PY = os.environ.get("TORCH_PYTHON", os.path.join(ROOT, ".venv-bench/bin/python"))
 TORCH_REF = os.environ.get("TORCH_REFERENCE", os.path.join(ROOT, "../shared/bench/torch_reference.py"))
 
-# workload -> (torch args, candle args); shapes identical on both sides.
+# The allocator setting of `reverie_nn::kernels::tune_allocator`, for binaries that do not call it.
+TUNABLES = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647:glibc.malloc.top_pad=268435456"
+WM_ARGS = ["--batch", "8", "--seq", "50", "--reps", "2", "--warmup", "1"]
+
+# workload -> (torch args, candle args); shapes identical on both sides. "wm" is the full
+# world-model update of `cargo bench -p reverie --bench update` beside its PyTorch twin
+# (scripts/torch_fixtures.py bench wm), switched between paths with REVERIE_KERNELS.
 WORKLOADS = {
+    "wm": (["scripts/torch_fixtures.py", "bench", "wm"] + WM_ARGS, ["wm"] + WM_ARGS),
     "w1": (["w1", "--batch", "160", "--reps", "3", "--warmup", "1", "--skip_fwdbwd", "1"],
            ["w1", "--batch", "160", "--reps", "3", "--warmup", "1"]),
     "w2": (["w2", "--reps", "10", "--warmup", "2"], ["w2", "--reps", "10", "--warmup", "2"]),
@@ -29,14 +36,14 @@ WORKLOADS = {
 }
 
 
-def bench_exe():
-    out = subprocess.run(["cargo", "bench", "-p", "reverie-nn", "--bench", "kernels", "--no-run",
+def bench_exe(pkg, name):
+    out = subprocess.run(["cargo", "bench", "-p", pkg, "--bench", name, "--no-run",
                           "--message-format", "json"], cwd=ROOT, capture_output=True, text=True, check=True)
     for line in out.stdout.splitlines():
         m = json.loads(line)
-        if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "kernels":
+        if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == name:
             return m["executable"]
-    sys.exit("bench executable not found")
+    sys.exit(f"bench executable {name} not found")
 
 
 def run(cmd, env):
@@ -56,8 +63,10 @@ def main():
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--only", default="w1,w2,w3,w4")
     ap.add_argument("--modes", default="torch,ref,fast")
+    ap.add_argument("--ref-rounds", type=int, default=99, help="run the slow candle reference only in the first N rounds")
     a = ap.parse_args()
-    exe = bench_exe()
+    exe = bench_exe("reverie-nn", "kernels")
+    wm_exe = bench_exe("reverie", "update") if "wm" in a.only.split(",") else None
     res = defaultdict(list)  # (bench, threads, fw) -> [median per run]
     gmacs = {}
     for rnd in range(a.rounds):
@@ -67,8 +76,16 @@ def main():
                 env = dict(os.environ, RAYON_NUM_THREADS=th, CANDLE_NUM_THREADS=th,
                            OMP_NUM_THREADS=th, MKL_NUM_THREADS=th)
                 for mode in a.modes.split(","):
+                    if mode == "ref" and rnd >= a.ref_rounds:
+                        continue
                     if mode == "torch":
-                        rows = run([TORCH_PY, TORCH_REF] + targs + ["--threads", th], env)
+                        script = [os.path.join(ROOT, targs[0])] + targs[1:] if w == "wm" else [TORCH_REF] + targs
+                        rows = run([TORCH_PY] + script + ["--threads", th], env)
+                    elif w == "wm":
+                        e = dict(env, REVERIE_KERNELS="1" if mode == "fast" else "0")
+                        if mode == "fast":
+                            e["GLIBC_TUNABLES"] = TUNABLES
+                        rows = run([wm_exe] + cargs, e)
                     else:
                         rows = run([exe] + cargs + ["--mode", mode], env)
                     for r in rows:
@@ -83,6 +100,9 @@ def main():
         for th in a.threads.split(","):
             med = {m: statistics.median(res[(b, th, m)]) if res[(b, th, m)] else None
                    for m in ("torch", "ref", "fast")}
+            if b.endswith("_infer"):  # the no-autograd planner, against torch's planning loop
+                base = res[(b[: -len("_infer")], th, "torch")]
+                med["torch"] = statistics.median(base) if base else None
             def f(x): return "–" if x is None else f"{x:.1f}"
             def r(x, y): return "–" if x is None or y is None else f"{x / y:.2f}"
             print(f"| {b} | {th} | {f(med['torch'])} | {f(med['ref'])} | {f(med['fast'])} | "

@@ -14,22 +14,13 @@ use super::{cpu_slice, from_vec, with_f32};
 
 #[inline(always)]
 fn onehot_body(l: &[f32], u: &[f32], c: usize, out: &mut [f32]) {
-    for ((lr, ur), or) in l
-        .chunks_exact(c)
-        .zip(u.chunks_exact(c))
-        .zip(out.chunks_exact_mut(c))
-    {
-        let mut best = f32::NEG_INFINITY;
-        let mut arg = 0usize;
-        for (i, (&lv, &uv)) in lr.iter().zip(ur).enumerate() {
-            let uv = uv.clamp(1e-6, 1.0 - 1e-6);
-            let v = lv - ln_pos(-ln_pos(uv));
-            // First maximum wins, as candle's and torch's argmax.
-            if v > best {
-                best = v;
-                arg = i;
-            }
-        }
+    // The perturbed logits go into `out` first (a branch-free loop that vectorises), then
+    // each row becomes its one-hot; the first maximum wins, as candle's and torch's argmax.
+    for ((o, &lv), &uv) in out.iter_mut().zip(l).zip(u) {
+        *o = lv - ln_pos(-ln_pos(uv.clamp(1e-6, 1.0 - 1e-6)));
+    }
+    for or in out.chunks_exact_mut(c) {
+        let arg = math::argmax(or);
         or.fill(0.0);
         or[arg] = 1.0;
     }

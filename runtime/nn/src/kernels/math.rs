@@ -142,6 +142,20 @@ pub fn log_softmax_row(x: &mut [f32]) {
     }
 }
 
+/// Index of the first maximum (0 for an empty slice).
+#[inline(always)]
+pub fn argmax(x: &[f32]) -> usize {
+    let mut best = f32::NEG_INFINITY;
+    let mut arg = 0;
+    for (i, &v) in x.iter().enumerate() {
+        if v > best {
+            best = v;
+            arg = i;
+        }
+    }
+    arg
+}
+
 /// Defines `$name(args)` that runs `$body(args)` compiled for AVX-512 or AVX2+FMA where the CPU
 /// has them (checked at run time), and the baseline build elsewhere.
 macro_rules! dispatch {

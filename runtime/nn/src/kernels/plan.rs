@@ -4,7 +4,8 @@
 //! iteration samples actions, rolls all N latents through the RSSM prior (LN-GRU + prior head +
 //! one-hot sample), scores them with the reward MLP on all H·N features plus γ^H·critic(last),
 //! and refits the action mean/std on the top-k elites with softmax weights. Everything works on
-//! buffers allocated once per shape (no allocation inside the loop), every Linear is one GEMM
+//! buffers allocated once per shape (inside the loop only the action noise is allocated, once
+//! per iteration), every Linear is one GEMM
 //! over all candidates, and the elementwise steps are fused (bias + ELU, LN, GRU gates).
 //!
 //! The stochastic state is never materialised: it is kept as the 32 class indices of its
@@ -16,7 +17,7 @@ use candle_core::{Result, Tensor};
 
 use super::elu::elu1;
 use super::gemm::{sgemm_par, Mat};
-use super::math::{dispatch, ln_pos};
+use super::math::{argmax, dispatch, ln_pos};
 use super::rnn::{gates_fwd, ln_fwd};
 use crate::layers::{Linear, LnGru, Mlp};
 use crate::rng::Rng;
@@ -91,22 +92,23 @@ dispatch!(fn elu_inplace(x: &mut [f32]) => elu_inplace_body);
 /// One-hot Gumbel-max sampling from logits (m × groups·classes) with uniforms u, to indices.
 #[inline(always)]
 fn sample_body(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) {
-    for ((lr, ur), o) in logits
-        .chunks_exact(classes)
-        .zip(u.chunks_exact(classes))
-        .zip(idx.iter_mut())
+    assert!(classes <= 1024, "at most 1024 classes");
+    // Perturb a whole block first (a branch-free loop that vectorises), then take the argmaxes.
+    const BLOCK: usize = 1024;
+    let mut tmp = [0.0f32; BLOCK];
+    let rows_per = (BLOCK / classes).max(1);
+    for ((lb, ub), ob) in logits
+        .chunks(rows_per * classes)
+        .zip(u.chunks(rows_per * classes))
+        .zip(idx.chunks_mut(rows_per))
     {
-        let mut best = f32::NEG_INFINITY;
-        let mut arg = 0u32;
-        for (i, (&l, &uv)) in lr.iter().zip(ur).enumerate() {
-            let uv = uv.clamp(1e-6, 1.0 - 1e-6);
-            let v = l - ln_pos(-ln_pos(uv));
-            if v > best {
-                best = v;
-                arg = i as u32;
-            }
+        let t = &mut tmp[..lb.len()];
+        for ((o, &l), &uv) in t.iter_mut().zip(lb).zip(ub) {
+            *o = l - ln_pos(-ln_pos(uv.clamp(1e-6, 1.0 - 1e-6)));
         }
-        *o = arg;
+        for (o, row) in ob.iter_mut().zip(t.chunks_exact(classes)) {
+            *o = argmax(row) as u32;
+        }
     }
 }
 dispatch!(fn sample_idx(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) => sample_body);
@@ -305,12 +307,15 @@ impl Planner {
         }
         let disc: Vec<f32> = (0..h).map(|t| c.gamma.powi(t as i32)).collect();
         for _ in 0..c.iterations {
+            // Drawn as `normal_vec` draws (Box-Muller pairs) so that the candle planning loop
+            // on the same stream gives the same plan; the only allocation per iteration.
+            let eps = rng.normal_vec(h * n * a);
             for t in 0..h {
                 for i in 0..n {
                     for j in 0..a {
-                        let e = rng.normal();
-                        let v = mean[t * a + j] + std[t * a + j] * e;
-                        self.acts[(t * n + i) * a + j] = v.clamp(-1.0, 1.0);
+                        let q = (t * n + i) * a + j;
+                        let v = mean[t * a + j] + std[t * a + j] * eps[q];
+                        self.acts[q] = v.clamp(-1.0, 1.0);
                     }
                 }
             }
