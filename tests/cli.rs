@@ -44,6 +44,26 @@ fn plugins_list_shows_first_party_and_c_plugins_with_kinds() {
             .unwrap_or_else(|| panic!("{id} not listed:\n{out}"));
         assert!(line.split_whitespace().nth(1) == Some(kind), "{line}");
     }
+    // The dmc env declares its URLB tasks in its manifest.
+    let dmc = out
+        .split("org.reverie.env.dmc")
+        .nth(1)
+        .unwrap_or_else(|| panic!("dmc not listed:\n{out}"));
+    let tasks = dmc.lines().nth(1).unwrap_or_default();
+    let urlb = ["walker_stand", "walker_walk", "walker_run", "walker_flip"]
+        .into_iter()
+        .chain([
+            "quadruped_stand",
+            "quadruped_walk",
+            "quadruped_run",
+            "quadruped_jump",
+        ]);
+    for t in urlb {
+        assert!(
+            tasks.trim_start().starts_with("tasks:") && tasks.contains(t),
+            "{t} not in `{tasks}`"
+        );
+    }
 }
 
 #[test]

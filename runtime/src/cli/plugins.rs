@@ -31,6 +31,9 @@ pub(super) fn run(cli: &Cli, cmd: &PluginsCommand) -> anyhow::Result<()> {
                     l.plugin.version,
                     l.library.display()
                 );
+                if !l.plugin.tasks.is_empty() {
+                    println!("    tasks: {}", l.plugin.tasks.join(", "));
+                }
             }
             for problem in registry.skipped() {
                 eprintln!("warning: skipped {problem}");

@@ -23,6 +23,9 @@ pub struct ManifestPlugin {
     pub kind: Kind,
     /// Semantic version.
     pub version: String,
+    /// For envs: the task names its config accepts (informational, shown by `reverie plugins list`).
+    #[serde(default)]
+    pub tasks: Vec<String>,
 }
 
 /// The suffix that marks a manifest file.
