@@ -6,12 +6,11 @@
 //! GEMM each; a bias added with `broadcast_add` costs another op and a reduction node. Here:
 //! dx = gy·wᵀ only if x tracks a graph, dw = xᵀ·gy only if w does, db = column sums of gy.
 //! Mostly-zero inputs (the one-hot latents: 32 of 1024 entries are 1) take a sparse path in the
-//! forward and in dw: a sum of the weight rows of the nonzeros. Products with few rows (the
-//! RSSM's batch of 16) use the skinny kernels of [`super::gemm`] instead of a packed GEMM.
+//! forward and in dw: a sum of the weight rows of the nonzeros.
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::gemm::{sgemm_par, skinny_nn, skinny_nt, skinny_tn, Mat, SKINNY_M};
+use super::gemm::{sgemm_par, Mat};
 use super::{cpu_slice, from_vec, with_f32};
 
 fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
@@ -74,10 +73,6 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize
         }
         return y;
     }
-    if m <= SKINNY_M {
-        skinny_nn(m, k, n, x, w, &mut y);
-        return y;
-    }
     let acc = b.is_some();
     sgemm_par(m, n, k, &mut y, n, acc, Mat::rm(x, k), Mat::rm(w, n));
     y
@@ -92,11 +87,7 @@ fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<G
         let v = with_f32(w, |ws| {
             with_f32(&gy, |gs| {
                 let mut dx = vec![0.0f32; m * k];
-                if m <= SKINNY_M {
-                    skinny_nt(m, k, n, gs, ws, &mut dx);
-                } else {
-                    sgemm_par(m, k, n, &mut dx, k, false, Mat::rm(gs, n), Mat::t(ws, n));
-                }
+                sgemm_par(m, k, n, &mut dx, k, false, Mat::rm(gs, n), Mat::t(ws, n));
                 dx
             })
         })??;
@@ -116,8 +107,6 @@ fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<G
                             axpy(&mut dw[j * n..(j + 1) * n], xs[i * k + j], gr);
                         }
                     }
-                } else if m <= SKINNY_M {
-                    skinny_tn(m, k, n, xs, gs, &mut dw);
                 } else {
                     sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
                 }
