@@ -8,6 +8,7 @@ cd "$root"
 bash scripts/setup.sh
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
-# Plugin libraries (cdylibs) must exist before the integration tests load them.
-cargo build --workspace
+# Plugin libraries (cdylibs) must exist before the integration tests load them. Building the test
+# targets in the same command unifies dev-dependency features once, so `cargo test` rebuilds nothing.
+cargo build --workspace --lib --bins --tests
 cargo test --workspace
