@@ -208,3 +208,27 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
     println!("wrote {}", out.display());
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_set_nested_keys_and_reject_unknown_ones() {
+        let cfg = Config::preset("tiny").unwrap();
+        let c = apply_overrides(
+            cfg.clone(),
+            &[
+                "train.batch_size=3".into(),
+                "agent.model.rssm.deter=7".into(),
+                "env.obs=pixels".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.train.batch_size, 3);
+        assert_eq!(c.agent.model.rssm.deter, 7);
+        assert_eq!(c.env.obs, crate::train::config::ObsKind::Pixels);
+        assert!(apply_overrides(cfg.clone(), &["train.batchsize=3".into()]).is_err());
+        assert!(apply_overrides(cfg, &["train.batch_size".into()]).is_err());
+    }
+}
