@@ -20,10 +20,11 @@ fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
     }
 }
 
-/// Inputs with at most 1/SPARSE_FRACTION nonzeros take the sparse path: the features
-/// [stoch, deter] (32 + 200 of 1224 nonzero, 19%) too. Streaming a weight row per nonzero runs
-/// at about the GEMM's rate per multiply-add, so the saving is the skipped zeros.
-const SPARSE_FRACTION: usize = 4;
+/// Inputs with at most 1/SPARSE_FRACTION nonzeros take the sparse path: [stoch, action] (38 of
+/// 1030, 3.7%) does; the features [stoch, deter] (232 of 1224, 19%) do not: with 1/4, perf on
+/// the W3 step put the scattered row sums and the scan at 28% of the time, more than the GEMM
+/// they replaced (the planner splits the one-hot and dense column blocks instead).
+const SPARSE_FRACTION: usize = 16;
 
 /// The nonzeros of x row by row as (row start offsets, column indices), or None when x is
 /// dense. The RSSM's input [stoch, action] is 32 ones in 1030 columns: a Linear over it is a
@@ -224,7 +225,7 @@ mod tests {
             (300, 65, 129, false),
             (16, 1030, 200, true),
             (5, 70, 9, true),
-            (40, 1224, 400, true),
+            (40, 1224, 400, true), // 3% nonzero (the mask below), so sparse
         ] {
             let mut x = rng.normal_tensor((m, k), &dev)?;
             if sparse {
