@@ -6,3 +6,11 @@ here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 
 # libmujoco 3.17.0, the DMC model files and the Mesa packages for headless rendering (dmc env plugin).
 bash "$here/setup-mujoco.sh"
+
+# A TrueType font for the text in plots and image strips (reverie plot; REVERIE_FONT overrides).
+if [ "${REVERIE_SKIP_APT:-0}" != 1 ] && [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ]; then
+  echo "setup: installing fonts-dejavu-core"
+  if [ "$(id -u)" = 0 ]; then sudo=""; else sudo="sudo"; fi
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends fonts-dejavu-core
+fi
