@@ -226,18 +226,28 @@ unsafe extern "C" fn explorer_train<T: Explorer>(
     })
 }
 
-unsafe extern "C" fn explorer_relabel<T: Explorer>(
+/// The shared body of `relabel` and `reward`: both write a host-allocated reward tensor.
+unsafe fn reward_into<T: Explorer>(
     inst: *mut RvInstance,
     inputs: *const RvTensorList,
     out_reward: *const RvTensor,
+    call: impl FnOnce(&mut T, &Inputs<'_>, &mut super::OutTensor<'_>) -> PluginResult<()>,
 ) -> RvStatus {
     with_instance::<T>(inst, |p| {
         let inputs = Inputs::from_raw(inputs)?;
         let out = out_reward
             .as_ref()
             .ok_or_else(|| PluginError::invalid("out_reward is NULL"))?;
-        p.relabel(&inputs, &mut out_tensor(out, "reward")?)
+        call(p, &inputs, &mut out_tensor(out, "reward")?)
     })
+}
+
+unsafe extern "C" fn explorer_relabel<T: Explorer>(
+    inst: *mut RvInstance,
+    inputs: *const RvTensorList,
+    out_reward: *const RvTensor,
+) -> RvStatus {
+    reward_into::<T>(inst, inputs, out_reward, |p, i, o| p.relabel(i, o))
 }
 
 unsafe extern "C" fn explorer_reward<T: Explorer>(
@@ -245,13 +255,7 @@ unsafe extern "C" fn explorer_reward<T: Explorer>(
     inputs: *const RvTensorList,
     out_reward: *const RvTensor,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let inputs = Inputs::from_raw(inputs)?;
-        let out = out_reward
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("out_reward is NULL"))?;
-        p.reward(&inputs, &mut out_tensor(out, "reward")?)
-    })
+    reward_into::<T>(inst, inputs, out_reward, |p, i, o| p.reward(i, o))
 }
 
 unsafe extern "C" fn explorer_reward_vjp<T: Explorer>(
