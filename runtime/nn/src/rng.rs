@@ -91,18 +91,23 @@ impl Rng {
     }
 
     pub fn normal_vec(&mut self, n: usize) -> Vec<f32> {
-        let mut v = Vec::with_capacity(n);
-        while v.len() < n {
+        let mut v = vec![0.0; n];
+        self.normal_fill(&mut v);
+        v
+    }
+
+    /// Fills `out` with the draws `normal_vec(out.len())` would return (Box-Muller pairs).
+    pub fn normal_fill(&mut self, out: &mut [f32]) {
+        for pair in out.chunks_mut(2) {
             let u1 = 1.0 - self.uniform_f64();
             let u2 = self.uniform_f64();
             let r = (-2.0 * u1.ln()).sqrt();
             let th = std::f64::consts::TAU * u2;
-            v.push((r * th.cos()) as f32);
-            if v.len() < n {
-                v.push((r * th.sin()) as f32);
+            pair[0] = (r * th.cos()) as f32;
+            if let Some(second) = pair.get_mut(1) {
+                *second = (r * th.sin()) as f32;
             }
         }
-        v
     }
 
     pub fn uniform_tensor<S: Into<Shape>>(

@@ -2,12 +2,14 @@
 //! (seed-code §15) and acting (seed-code §6.6).
 
 use candle_core::{Device, Result, Tensor};
+use reverie_nn::kernels::act::{ActLatent, ActLayers, ActNet, EncoderLayers};
+use reverie_nn::kernels::{self, with_f32};
 use reverie_nn::norm::StreamNorm;
 use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
 use serde::{Deserialize, Serialize};
 
 use crate::behavior::{ac_losses, imagine, AcLosses, Actor, BehaviorConfig, Imagined};
-use crate::model::{Batch, ModelConfig, ObsSpace, State, WorldModel};
+use crate::model::{Batch, Encoder, ModelConfig, ObsSpace, State, WorldModel};
 
 /// Model and behaviour configuration (the parts a checkpoint must reproduce exactly).
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -42,9 +44,44 @@ pub struct UpdateMetrics {
 
 /// The carried acting state: the last posterior and the action sent to the env.
 #[derive(Clone, Debug)]
-pub struct ActState {
-    pub latent: State,
-    pub action: Tensor,
+pub enum ActState {
+    /// Acting through candle's graph ops (with `REVERIE_KERNELS=0`).
+    Candle { latent: State, action: Tensor },
+    /// Acting through the host engine [`ActNet`].
+    Host(ActLatent),
+}
+
+/// The layers `act` reads, as the host engine takes them.
+fn act_layers<'a>(wm: &'a WorldModel, actor: &'a Actor) -> ActLayers<'a> {
+    let encoder = match (&wm.encoder, &wm.obs_space) {
+        (
+            Encoder::Cnn(convs),
+            ObsSpace::Pixels {
+                height,
+                width,
+                channels,
+            },
+        ) => EncoderLayers::Cnn {
+            convs,
+            input: [*channels, *height, *width],
+        },
+        (Encoder::Mlp(m), _) => EncoderLayers::Mlp(m),
+        (Encoder::Cnn(_), ObsSpace::State { .. }) => unreachable!("a CNN encoder on states"),
+    };
+    let r = &wm.rssm;
+    ActLayers {
+        encoder,
+        img_in: &r.img_in,
+        cell: &r.cell,
+        obs_out: &r.obs_out,
+        obs_dist: &r.obs_dist,
+        groups: r.cfg.stoch,
+        classes: r.cfg.discrete,
+        actor: &actor.mlp,
+        actor_mean: &actor.mean,
+        actor_std: &actor.std,
+        min_std: actor.min_std as f32,
+    }
 }
 
 pub struct Dreamer {
@@ -64,6 +101,10 @@ pub struct Dreamer {
     pub reward_norm: StreamNorm,
     /// Actor-critic updates done (drives the slow-critic copy).
     pub updates: u64,
+    /// The host acting engine, built at the first host-path `act`.
+    act_net: Option<ActNet>,
+    /// Whether the weights changed since `act_net` copied them.
+    act_net_stale: bool,
 }
 
 impl Dreamer {
@@ -144,6 +185,8 @@ impl Dreamer {
             critic_opt,
             reward_norm: StreamNorm::new(rn.momentum, rn.scale, rn.eps),
             updates: 0,
+            act_net: None,
+            act_net_stale: false,
         })
     }
 
@@ -166,6 +209,7 @@ impl Dreamer {
         let (loss, out, wm) = self.wm.loss(batch, noise)?;
         let grads = loss.backward()?;
         let info = self.model_opt.step(&grads)?;
+        self.weights_changed();
         drop(grads);
         m.missing_grads.extend(info.missing);
         m.model_grad_norm = info.grad_norm;
@@ -189,6 +233,7 @@ impl Dreamer {
         let (actor_loss, critic_loss, ac, _) = self.ac_losses(start, noise)?;
         let ga = actor_loss.backward()?;
         let ia = self.actor_opt.step(&ga)?;
+        self.weights_changed();
         drop(ga);
         let gc = critic_loss.backward()?;
         let ic = self.critic_opt.step(&gc)?;
@@ -229,29 +274,82 @@ impl Dreamer {
         Ok((actor_loss, critic_loss, ac, imag))
     }
 
-    pub fn initial_act_state(&self) -> Result<ActState> {
-        Ok(ActState {
+    /// Tells the host acting engine to copy the weights again before its next step (called
+    /// after every optimiser step; call it after changing the variables any other way).
+    pub fn weights_changed(&mut self) {
+        self.act_net_stale = true;
+    }
+
+    /// The state before the first `act`: the host engine's unless `REVERIE_KERNELS=0`.
+    pub fn initial_act_state(&mut self) -> Result<ActState> {
+        if kernels::enabled() {
+            self.initial_act_state_host()
+        } else {
+            self.initial_act_state_candle()
+        }
+    }
+
+    /// The initial state of the candle acting path.
+    pub fn initial_act_state_candle(&self) -> Result<ActState> {
+        Ok(ActState::Candle {
             latent: self.wm.rssm.initial(1, &self.dev)?,
             action: Tensor::zeros((1, self.wm.action_dim), candle_core::DType::F32, &self.dev)?,
         })
     }
 
+    /// The initial state of the host acting path.
+    pub fn initial_act_state_host(&mut self) -> Result<ActState> {
+        Ok(ActState::Host(self.act_net()?.initial()))
+    }
+
+    /// The host engine with the current weights.
+    fn act_net(&mut self) -> Result<&mut ActNet> {
+        let layers = act_layers(&self.wm_frozen, &self.actor_frozen);
+        match &mut self.act_net {
+            Some(net) if self.act_net_stale => net.copy_weights(&layers)?,
+            Some(_) => {}
+            None => self.act_net = Some(ActNet::new(&layers)?),
+        }
+        self.act_net_stale = false;
+        Ok(self.act_net.as_mut().expect("built above"))
+    }
+
     /// One acting step: posterior update from `obs` (a single pre-processed observation with a
-    /// leading batch dim of 1), then the actor's sample (training) or mean (eval).
+    /// leading batch dim of 1), then the actor's sample (training) or mean (eval), on the path
+    /// `state` belongs to. Both paths draw the same random numbers in the same order.
     pub fn act(
-        &self,
+        &mut self,
         obs: &Tensor,
         is_first: bool,
         state: &mut ActState,
         explore: bool,
         rng: &mut Rng,
     ) -> Result<Vec<f32>> {
+        match state {
+            ActState::Host(s) => {
+                let net = self.act_net()?;
+                with_f32(obs, |o| net.step(o, is_first, explore, rng, s))?;
+                Ok(s.action.clone())
+            }
+            ActState::Candle { latent, action } => {
+                self.act_candle(obs, is_first, latent, action, explore, rng)
+            }
+        }
+    }
+
+    fn act_candle(
+        &self,
+        obs: &Tensor,
+        is_first: bool,
+        state: &mut State,
+        prev_action: &mut Tensor,
+        explore: bool,
+        rng: &mut Rng,
+    ) -> Result<Vec<f32>> {
         let wm = &self.wm_frozen;
         let embed = wm.encoder.forward(obs)?;
         let first = Tensor::new(&[if is_first { 1.0f32 } else { 0.0 }], &self.dev)?;
-        let latent = wm
-            .rssm
-            .obs_step(&state.latent, &state.action, &embed, &first, rng)?;
+        let latent = wm.rssm.obs_step(state, prev_action, &embed, &first, rng)?;
         let feat = wm.rssm.state_feat(&latent)?;
         let dist = self.actor_frozen.dist(&feat)?;
         let action = if explore {
@@ -261,8 +359,8 @@ impl Dreamer {
             dist.mode()
         };
         let out = action.flatten_all()?.to_vec1::<f32>()?;
-        state.latent = latent;
-        state.action = action;
+        *state = latent;
+        *prev_action = action;
         Ok(out)
     }
 }
@@ -414,12 +512,81 @@ mod tests {
         assert_eq!(agent.wm.feat_dim(), 1224);
     }
 
+    /// The host acting path follows the candle path step by step: same actions, latents and
+    /// random draws over 20 steps with an `is_first` reset and an update (the weight copy) in
+    /// between, exploring and not.
+    fn host_acting_matches_candle_acting(obs: ObsSpace) {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(2);
+        let mut agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
+        let mut host = agent.initial_act_state_host().unwrap();
+        let mut cand = agent.initial_act_state_candle().unwrap();
+        let (mut rng_h, mut rng_c) = (Rng::new(9), Rng::new(9));
+        let close = |a: &[f32], b: &[f32], what: &str, i: usize| {
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-5, "step {i} {what}: {a:?} vs {b:?}");
+            }
+        };
+        for i in 0..20 {
+            if i == 10 {
+                let batch = random_batch(&mut rng, &obs, 2, 4, 2);
+                agent.update(&batch, &mut rng).unwrap();
+            }
+            let o = match &obs {
+                ObsSpace::Pixels {
+                    height,
+                    width,
+                    channels,
+                } => rng.uniform_tensor((1, *channels, *height, *width), -0.5, 0.5, &dev),
+                ObsSpace::State { dim } => rng.normal_tensor((1, *dim), &dev),
+            }
+            .unwrap();
+            let (first, explore) = (i == 0 || i == 13, i % 3 != 0);
+            let ah = agent
+                .act(&o, first, &mut host, explore, &mut rng_h)
+                .unwrap();
+            let ac = agent
+                .act(&o, first, &mut cand, explore, &mut rng_c)
+                .unwrap();
+            close(&ah, &ac, "action", i);
+            assert_eq!(
+                rng_h.state(),
+                rng_c.state(),
+                "step {i}: random draws differ"
+            );
+            let (ActState::Host(h), ActState::Candle { latent, .. }) = (&host, &cand) else {
+                unreachable!()
+            };
+            let deter: Vec<f32> = latent.deter.flatten_all().unwrap().to_vec1().unwrap();
+            close(&h.deter, &deter, "deter", i);
+            let onehot: Vec<f32> = latent.stoch.flatten_all().unwrap().to_vec1().unwrap();
+            let classes = agent.cfg.model.rssm.discrete;
+            let idx = reverie_nn::kernels::plan::onehot_indices(&onehot, classes);
+            assert_eq!(h.stoch, idx, "step {i}: stoch");
+        }
+    }
+
+    #[test]
+    fn host_acting_matches_candle_acting_state() {
+        host_acting_matches_candle_acting(ObsSpace::State { dim: 5 });
+    }
+
+    #[test]
+    fn host_acting_matches_candle_acting_pixels() {
+        host_acting_matches_candle_acting(ObsSpace::Pixels {
+            height: 64,
+            width: 64,
+            channels: 3,
+        });
+    }
+
     #[test]
     fn acting_returns_bounded_actions() {
         let dev = Device::Cpu;
         let mut rng = Rng::new(1);
         let obs = ObsSpace::State { dim: 3 };
-        let agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
+        let mut agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
         let mut st = agent.initial_act_state().unwrap();
         for i in 0..5 {
             let o = rng.normal_tensor((1, 3), &dev).unwrap();

@@ -339,6 +339,7 @@ impl Trainer {
         let a = checkpoint::load(&d.join("agent.safetensors"))?;
         checkpoint::check_version(&a)?;
         self.agent.store.load_from(&a.tensors, "")?;
+        self.agent.weights_changed();
         let s = checkpoint::load(&d.join("state.safetensors"))?;
         let st: TrainState = serde_json::from_str(s.meta("state")?)?;
         let ag = &mut self.agent;

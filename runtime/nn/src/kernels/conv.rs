@@ -176,13 +176,13 @@ fn add_channel_sums(gb: &mut [f32], g: &[f32], ch: usize, p: usize, nbj: usize) 
 // conv2d
 
 #[derive(Clone, Copy, Debug)]
-struct ConvShape {
+pub(super) struct ConvShape {
     n: usize,
     o: usize,
     g: Geom,
 }
 
-fn conv_shape(x: &[usize], w: &[usize], stride: usize) -> Result<ConvShape> {
+pub(super) fn conv_shape(x: &[usize], w: &[usize], stride: usize) -> Result<ConvShape> {
     let (&[n, c, h, wd], &[o, c2, k, k2]) = (x, w) else {
         bail!("reverie conv2d: x {x:?} and w {w:?} must be rank 4")
     };
@@ -201,6 +201,49 @@ fn conv_shape(x: &[usize], w: &[usize], stride: usize) -> Result<ConvShape> {
     Ok(ConvShape { n, o, g })
 }
 
+impl ConvShape {
+    /// Output elements per sample (o · ho · wo).
+    pub(super) fn out_len(&self) -> usize {
+        self.o * self.g.small()
+    }
+    /// The output of one sample, (o, ho, wo).
+    pub(super) fn out_dims(&self) -> (usize, usize, usize) {
+        (self.o, self.g.ho, self.g.wo)
+    }
+    /// im2col scratch for one sample (c·k·k · ho·wo).
+    pub(super) fn cols_len(&self) -> usize {
+        self.g.rows() * self.g.small()
+    }
+}
+
+/// conv2d + bias of the `ych.len() / out_len` samples in `xs` into `ych` (batch-major), with
+/// scratch `cols` (rows × samples·p) and, for more than one sample, `tmp` (o × samples·p).
+pub(super) fn conv2d_chunk(
+    sh: &ConvShape,
+    xs: &[f32],
+    w: &[f32],
+    b: &[f32],
+    ych: &mut [f32],
+    cols: &mut [f32],
+    tmp: &mut [f32],
+) {
+    let (o, g) = (sh.o, sh.g);
+    let (p, rows, xsz) = (g.small(), g.rows(), g.big());
+    let nbj = ych.len() / (o * p);
+    let q = nbj * p;
+    for j in 0..nbj {
+        im2col(&g, &xs[j * xsz..(j + 1) * xsz], cols, q, j * p);
+    }
+    let out: &mut [f32] = if nbj == 1 { ych } else { &mut tmp[..o * q] };
+    for (oc, row) in out.chunks_mut(q).enumerate() {
+        row.fill(b[oc]);
+    }
+    sgemm(o, q, rows, out, q, true, Mat::rm(w, rows), Mat::rm(cols, q));
+    if nbj > 1 {
+        scatter(&tmp[..o * q], o, p, nbj, ych);
+    }
+}
+
 fn conv2d_fwd(sh: &ConvShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
     let (n, o, g) = (sh.n, sh.o, sh.g);
     let (p, rows, xsz) = (g.small(), g.rows(), g.big());
@@ -208,22 +251,7 @@ fn conv2d_fwd(sh: &ConvShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
     let mut y = vec![0.0f32; n * o * p];
     y.par_chunks_mut(nb * o * p).enumerate().for_each_init(
         || (vec![0.0f32; rows * nb * p], vec![0.0f32; o * nb * p]),
-        |(cols, tmp), (ci, ych)| {
-            let nbj = ych.len() / (o * p);
-            let q = nbj * p;
-            let xs = &x[ci * nb * xsz..];
-            for j in 0..nbj {
-                im2col(&g, &xs[j * xsz..(j + 1) * xsz], cols, q, j * p);
-            }
-            let out: &mut [f32] = if nbj == 1 { ych } else { &mut tmp[..o * q] };
-            for (oc, row) in out.chunks_mut(q).enumerate() {
-                row.fill(b[oc]);
-            }
-            sgemm(o, q, rows, out, q, true, Mat::rm(w, rows), Mat::rm(cols, q));
-            if nbj > 1 {
-                scatter(&tmp[..o * q], o, p, nbj, ych);
-            }
-        },
+        |(cols, tmp), (ci, ych)| conv2d_chunk(sh, &x[ci * nb * xsz..], w, b, ych, cols, tmp),
     );
     y
 }

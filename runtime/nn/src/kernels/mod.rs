@@ -15,7 +15,8 @@
 //! - [`cat::onehot_st`], [`cat::onehot_sample`], [`cat::categorical_kl`]: the 32×32 latents'
 //!   straight-through Gumbel-max sample and KL, one op each;
 //! - [`plan::Planner`]: a no-autograd MPPI planning loop on preallocated buffers, with the
-//!   one-hot latents kept as indices (sparse Linears).
+//!   one-hot latents kept as indices (sparse Linears);
+//! - [`act::ActNet`]: the acting step (encoder, posterior update, actor) the same way.
 //!
 //! Every op is tested against candle's own ops on random shapes, forward and backward.
 //!
@@ -26,6 +27,7 @@
 //! environment, read once) routes the layer functions back to candle's reference ops, which
 //! the benchmarks and the fixture tests use to compare the two paths.
 
+pub mod act;
 pub mod cat;
 pub mod conv;
 pub mod elu;
@@ -129,8 +131,8 @@ fn cpu_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     Ok(&s.as_slice::<f32>()?[a..b])
 }
 
-/// Runs `f` on the f32 data of `t` (made contiguous first).
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+/// Runs `f` on the f32 data of `t` (made contiguous first; no copy when it already is).
+pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     match &*st {

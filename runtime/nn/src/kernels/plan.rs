@@ -19,11 +19,27 @@ use super::elu::elu1;
 use super::gemm::{sgemm_par, Mat};
 use super::math::{argmax, dispatch, ln_pos};
 use super::rnn::{gates_fwd, ln_fwd};
+use super::with_f32;
 use crate::layers::{Linear, LnGru, Mlp};
 use crate::rng::Rng;
 
 fn host(t: &Tensor) -> Result<Vec<f32>> {
     t.flatten_all()?.to_vec1::<f32>()
+}
+
+/// Copies `t`'s data into `dst` (same element count), without allocating.
+pub(super) fn copy_into(t: &Tensor, dst: &mut [f32]) -> Result<()> {
+    let fits = with_f32(t, |s| {
+        let fits = s.len() == dst.len();
+        if fits {
+            dst.copy_from_slice(s);
+        }
+        fits
+    })?;
+    if !fits {
+        candle_core::bail!("copy_into: {:?} into {} elements", t.dims(), dst.len());
+    }
+    Ok(())
 }
 
 /// A Linear's weights on the host: w (k × n) row-major, b (n).
@@ -50,9 +66,21 @@ impl Dense {
         })
     }
 
+    /// Copies the weights of a Linear of the same shape (no allocation).
+    pub fn copy_from(&mut self, l: &Linear) -> Result<()> {
+        copy_into(&l.w, &mut self.w)?;
+        match &l.b {
+            Some(b) => copy_into(b, &mut self.b),
+            None => {
+                self.b.fill(0.0);
+                Ok(())
+            }
+        }
+    }
+
     /// out (m × n) = b + Σ_g w[g·classes + idx[i, g]]: the Linear over the one-hot block (the
     /// first groups·classes input rows) given by its indices.
-    fn sparse_rows(&self, idx: &[u32], groups: usize, classes: usize, out: &mut [f32]) {
+    pub(super) fn sparse_rows(&self, idx: &[u32], groups: usize, classes: usize, out: &mut [f32]) {
         let n = self.n;
         for (row, ids) in out.chunks_exact_mut(n).zip(idx.chunks_exact(groups)) {
             row.copy_from_slice(&self.b);
@@ -66,14 +94,14 @@ impl Dense {
     }
 
     /// out (m × n) += x (m × kk) · w[row0 .. row0 + kk].
-    fn gemm_rows(&self, x: &[f32], m: usize, row0: usize, kk: usize, out: &mut [f32]) {
+    pub(super) fn gemm_rows(&self, x: &[f32], m: usize, row0: usize, kk: usize, out: &mut [f32]) {
         let n = self.n;
         let w = &self.w[row0 * n..(row0 + kk) * n];
         sgemm_par(m, n, kk, out, n, true, Mat::rm(x, kk), Mat::rm(w, n));
     }
 
     /// out (m × n) = b + x (m × k) · w.
-    fn affine(&self, x: &[f32], m: usize, out: &mut [f32]) {
+    pub(super) fn affine(&self, x: &[f32], m: usize, out: &mut [f32]) {
         for row in out.chunks_exact_mut(self.n) {
             row.copy_from_slice(&self.b);
         }
@@ -87,7 +115,7 @@ fn elu_inplace_body(x: &mut [f32]) {
         *v = elu1(*v);
     }
 }
-dispatch!(fn elu_inplace(x: &mut [f32]) => elu_inplace_body);
+dispatch!(pub(super) fn elu_inplace(x: &mut [f32]) => elu_inplace_body);
 
 /// One-hot Gumbel-max sampling from logits (m × groups·classes) with uniforms u, to indices.
 #[inline(always)]
@@ -111,24 +139,92 @@ fn sample_body(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) {
         }
     }
 }
-dispatch!(fn sample_idx(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) => sample_body);
+dispatch!(pub(super) fn sample_idx(logits: &[f32], u: &[f32], classes: usize, idx: &mut [u32]) => sample_body);
 
-/// The RSSM prior step and the heads on the host.
+/// The RSSM's deterministic transition on the host: h' = LN-GRU(ELU(img_in([stoch, action])), h).
 #[derive(Clone, Debug)]
-pub struct ImagNet {
+pub struct DeterNet {
     pub img_in: Dense,
     pub gru: Dense,
     pub ln_g: Vec<f32>,
     pub ln_b: Vec<f32>,
     pub ln_eps: f32,
     pub update_bias: f32,
-    pub img_out: Dense,
-    pub img_dist: Dense,
     pub groups: usize,
     pub classes: usize,
     pub deter: usize,
     pub hidden: usize,
     pub action: usize,
+}
+
+impl DeterNet {
+    pub fn new(img_in: &Linear, cell: &LnGru, groups: usize, classes: usize) -> Result<Self> {
+        let img_in = Dense::from_linear(img_in)?;
+        Ok(DeterNet {
+            action: img_in.k - groups * classes,
+            hidden: img_in.n,
+            img_in,
+            gru: Dense::from_linear(&cell.lin)?,
+            ln_g: host(&cell.ln.gamma)?,
+            ln_b: host(&cell.ln.beta)?,
+            ln_eps: cell.ln.eps as f32,
+            update_bias: cell.update_bias as f32,
+            groups,
+            classes,
+            deter: cell.size,
+        })
+    }
+
+    /// Copies the weights of layers of the same shapes (no allocation).
+    pub fn copy_from(&mut self, img_in: &Linear, cell: &LnGru) -> Result<()> {
+        self.img_in.copy_from(img_in)?;
+        self.gru.copy_from(&cell.lin)?;
+        copy_into(&cell.ln.gamma, &mut self.ln_g)?;
+        copy_into(&cell.ln.beta, &mut self.ln_b)
+    }
+
+    /// next (m × deter) from the stoch indices `idx` (m × groups; None: an all-zero stoch),
+    /// actions (m × action) and prev (m × deter). Scratch: x (m × hidden), parts and normed
+    /// (m × 3·deter).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn step(
+        &self,
+        idx: Option<&[u32]>,
+        acts: &[f32],
+        prev: &[f32],
+        m: usize,
+        x: &mut [f32],
+        parts: &mut [f32],
+        normed: &mut [f32],
+        next: &mut [f32],
+    ) {
+        let (d, stoch) = (self.deter, self.groups * self.classes);
+        // x = ELU(img_in([stoch, action])): 32 weight rows + the action rows.
+        match idx {
+            Some(idx) => self.img_in.sparse_rows(idx, self.groups, self.classes, x),
+            None => x
+                .chunks_exact_mut(self.hidden)
+                .for_each(|r| r.copy_from_slice(&self.img_in.b)),
+        }
+        self.img_in.gemm_rows(acts, m, stoch, self.action, x);
+        elu_inplace(x);
+        // parts = LN([x, h] @ W + b): two GEMMs instead of a concatenation.
+        for row in parts.chunks_exact_mut(3 * d) {
+            row.copy_from_slice(&self.gru.b);
+        }
+        self.gru.gemm_rows(x, m, 0, self.hidden, parts);
+        self.gru.gemm_rows(prev, m, self.hidden, d, parts);
+        ln_fwd(parts, &self.ln_g, &self.ln_b, self.ln_eps, normed);
+        gates_fwd(normed, prev, d, self.update_bias, next);
+    }
+}
+
+/// The RSSM prior step and the heads on the host.
+#[derive(Clone, Debug)]
+pub struct ImagNet {
+    pub trans: DeterNet,
+    pub img_out: Dense,
+    pub img_dist: Dense,
 }
 
 impl ImagNet {
@@ -140,32 +236,19 @@ impl ImagNet {
         groups: usize,
         classes: usize,
     ) -> Result<Self> {
-        let img_in = Dense::from_linear(img_in)?;
-        let hidden = img_in.n;
-        let deter = cell.size;
         Ok(ImagNet {
-            action: img_in.k - groups * classes,
-            img_in,
-            gru: Dense::from_linear(&cell.lin)?,
-            ln_g: host(&cell.ln.gamma)?,
-            ln_b: host(&cell.ln.beta)?,
-            ln_eps: cell.ln.eps as f32,
-            update_bias: cell.update_bias as f32,
+            trans: DeterNet::new(img_in, cell, groups, classes)?,
             img_out: Dense::from_linear(img_out)?,
             img_dist: Dense::from_linear(img_dist)?,
-            groups,
-            classes,
-            deter,
-            hidden,
         })
     }
 }
 
-/// An MLP (ELU hidden layers, linear output) on the host.
+/// An MLP (ELU hidden layers, optional linear output) on the host.
 #[derive(Clone, Debug)]
 pub struct MlpNet {
     pub layers: Vec<Dense>,
-    pub out: Dense,
+    pub out: Option<Dense>,
 }
 
 impl MlpNet {
@@ -175,36 +258,89 @@ impl MlpNet {
             .iter()
             .map(Dense::from_linear)
             .collect::<Result<Vec<_>>>()?;
-        let out = Dense::from_linear(m.out.as_ref().expect("an MLP head with an output layer"))?;
+        let out = m.out.as_ref().map(Dense::from_linear).transpose()?;
         Ok(MlpNet { layers, out })
     }
 
-    /// out (m) for features [one-hot(idx), deter]; h1, h2 scratch (m × units).
+    /// Copies the weights of an MLP of the same shapes (no allocation).
+    pub fn copy_from(&mut self, m: &Mlp) -> Result<()> {
+        for (d, l) in self.layers.iter_mut().zip(&m.layers) {
+            d.copy_from(l)?;
+        }
+        match (&mut self.out, &m.out) {
+            (Some(d), Some(l)) => d.copy_from(l),
+            _ => Ok(()),
+        }
+    }
+
+    /// Width of the hidden layers.
+    pub fn units(&self) -> usize {
+        self.layers[0].n
+    }
+
+    /// The hidden layers on features [one-hot(idx), deter] (m rows, idx m × groups); the result
+    /// is in the returned one of h1, h2 (scratch of at least m × units each).
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn hidden_onehot<'a>(
+        &self,
+        idx: &[u32],
+        deter: &[f32],
+        m: usize,
+        groups: usize,
+        classes: usize,
+        h1: &'a mut [f32],
+        h2: &'a mut [f32],
+    ) -> &'a [f32] {
+        let first = &self.layers[0];
+        let (u, stoch) = (first.n, groups * classes);
+        let (h1, h2) = (&mut h1[..m * u], &mut h2[..m * u]);
+        first.sparse_rows(idx, groups, classes, h1);
+        first.gemm_rows(deter, m, stoch, first.k - stoch, h1);
+        elu_inplace(h1);
+        self.deeper(m, h1, h2)
+    }
+
+    /// The hidden layers on dense inputs x (m × k); as [`Self::hidden_onehot`].
+    pub(super) fn hidden_dense<'a>(
+        &self,
+        x: &[f32],
+        m: usize,
+        h1: &'a mut [f32],
+        h2: &'a mut [f32],
+    ) -> &'a [f32] {
+        let u = self.units();
+        let (h1, h2) = (&mut h1[..m * u], &mut h2[..m * u]);
+        self.layers[0].affine(x, m, h1);
+        elu_inplace(h1);
+        self.deeper(m, h1, h2)
+    }
+
+    /// Layers 1.. from layer 0's output in `a`.
+    fn deeper<'a>(&self, m: usize, mut a: &'a mut [f32], mut b: &'a mut [f32]) -> &'a [f32] {
+        for l in &self.layers[1..] {
+            l.affine(a, m, b);
+            elu_inplace(b);
+            std::mem::swap(&mut a, &mut b);
+        }
+        a
+    }
+
+    /// out (m) for features [one-hot(idx), deter] through an output layer of width 1; h1, h2
+    /// scratch (m × units).
     #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         idx: &[u32],
         deter: &[f32],
         m: usize,
-        net: &ImagNet,
+        net: &DeterNet,
         h1: &mut [f32],
         h2: &mut [f32],
         out: &mut [f32],
     ) {
-        let first = &self.layers[0];
-        let u = first.n;
-        let (h1, h2) = (&mut h1[..m * u], &mut h2[..m * u]);
-        first.sparse_rows(idx, net.groups, net.classes, h1);
-        first.gemm_rows(deter, m, net.groups * net.classes, net.deter, h1);
-        elu_inplace(h1);
-        let (mut a, mut b) = (h1, h2);
-        for l in &self.layers[1..] {
-            l.affine(a, m, b);
-            elu_inplace(b);
-            std::mem::swap(&mut a, &mut b);
-        }
+        let a = self.hidden_onehot(idx, deter, m, net.groups, net.classes, h1, h2);
         // Output width 1: a dot product per row.
-        let o = &self.out;
+        let o = self.out.as_ref().expect("a head with an output layer");
         for (i, r) in out.iter_mut().enumerate().take(m) {
             let row = &a[i * o.k..(i + 1) * o.k];
             *r = o.b[0] + super::math::dot(row, &o.w[..o.k]);
@@ -268,15 +404,16 @@ pub struct Planner {
 impl Planner {
     pub fn new(net: ImagNet, reward: MlpNet, critic: MlpNet, cfg: PlanConfig) -> Self {
         let (n, h) = (cfg.candidates, cfg.horizon);
-        let units = reward.layers[0].n.max(critic.layers[0].n);
-        let stoch = net.groups * net.classes;
+        let units = reward.units().max(critic.units());
+        let t = &net.trans;
+        let stoch = t.groups * t.classes;
         Planner {
-            acts: vec![0.0; h * n * net.action],
-            idx: vec![0; (h + 1) * n * net.groups],
-            deters: vec![0.0; (h + 1) * n * net.deter],
-            x: vec![0.0; n * net.hidden],
-            parts: vec![0.0; n * 3 * net.deter],
-            normed: vec![0.0; n * 3 * net.deter],
+            acts: vec![0.0; h * n * t.action],
+            idx: vec![0; (h + 1) * n * t.groups],
+            deters: vec![0.0; (h + 1) * n * t.deter],
+            x: vec![0.0; n * t.hidden],
+            parts: vec![0.0; n * 3 * t.deter],
+            normed: vec![0.0; n * 3 * t.deter],
             y: vec![0.0; n * net.img_out.n],
             logits: vec![0.0; n * stoch],
             u: vec![0.0; n * stoch],
@@ -297,8 +434,8 @@ impl Planner {
     /// first action of the final mean (A).
     pub fn plan(&mut self, deter0: &[f32], stoch0: &[u32], rng: &mut Rng) -> Vec<f32> {
         let c = self.cfg.clone();
-        let (n, h, a) = (c.candidates, c.horizon, self.net.action);
-        let (d, g) = (self.net.deter, self.net.groups);
+        let (n, h, a) = (c.candidates, c.horizon, self.net.trans.action);
+        let (d, g) = (self.net.trans.deter, self.net.trans.groups);
         let mut mean = vec![0.0f32; h * a];
         let mut std = vec![1.0f32; h * a];
         for i in 0..n {
@@ -327,7 +464,7 @@ impl Planner {
                 &self.idx[n * g..(h + 1) * n * g],
                 &self.deters[n * d..(h + 1) * n * d],
                 h * n,
-                &self.net,
+                &self.net.trans,
                 &mut self.h1,
                 &mut self.h2,
                 &mut self.r,
@@ -336,7 +473,7 @@ impl Planner {
                 &self.idx[h * n * g..(h + 1) * n * g],
                 &self.deters[h * n * d..(h + 1) * n * d],
                 n,
-                &self.net,
+                &self.net.trans,
                 &mut self.h1,
                 &mut self.h2,
                 &mut self.v,
@@ -384,32 +521,21 @@ impl Planner {
     /// Prior step t for all candidates: state slot t → slot t + 1.
     fn step(&mut self, t: usize, rng: &mut Rng) {
         let net = &self.net;
-        let (n, a) = (self.cfg.candidates, net.action);
-        let (d, g, cl, hid) = (net.deter, net.groups, net.classes, net.hidden);
-        let stoch = g * cl;
+        let (n, a) = (self.cfg.candidates, net.trans.action);
+        let (d, g, cl) = (net.trans.deter, net.trans.groups, net.trans.classes);
         let (prev, next) = self.deters.split_at_mut((t + 1) * n * d);
         let prev = &prev[t * n * d..];
         let next = &mut next[..n * d];
-        // x = ELU(img_in([stoch, action])): 32 weight rows + the action rows.
-        net.img_in
-            .sparse_rows(&self.idx[t * n * g..(t + 1) * n * g], g, cl, &mut self.x);
-        let acts = &self.acts[t * n * a..(t + 1) * n * a];
-        net.img_in.gemm_rows(acts, n, stoch, a, &mut self.x);
-        elu_inplace(&mut self.x);
-        // parts = LN([x, h] @ W + b): two GEMMs instead of a concatenation.
-        for row in self.parts.chunks_exact_mut(3 * d) {
-            row.copy_from_slice(&net.gru.b);
-        }
-        net.gru.gemm_rows(&self.x, n, 0, hid, &mut self.parts);
-        net.gru.gemm_rows(prev, n, hid, d, &mut self.parts);
-        ln_fwd(
-            &self.parts,
-            &net.ln_g,
-            &net.ln_b,
-            net.ln_eps,
+        net.trans.step(
+            Some(&self.idx[t * n * g..(t + 1) * n * g]),
+            &self.acts[t * n * a..(t + 1) * n * a],
+            prev,
+            n,
+            &mut self.x,
+            &mut self.parts,
             &mut self.normed,
+            next,
         );
-        gates_fwd(&self.normed, prev, d, net.update_bias, next);
         // Prior logits and the one-hot sample (as indices).
         net.img_out.affine(next, n, &mut self.y);
         elu_inplace(&mut self.y);
@@ -517,7 +643,7 @@ mod tests {
             &p.idx[n * g..2 * n * g],
             &p.deters[n * d..2 * n * d],
             n,
-            &p.net,
+            &p.net.trans,
             &mut h1,
             &mut h2,
             &mut out,

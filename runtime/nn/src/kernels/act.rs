@@ -1,0 +1,294 @@
+//! The acting step without autograd (issue 5, item 3): one observation in, one action out.
+//!
+//! [`ActNet::step`] is the candle acting path (`Dreamer::act`: encoder, `Rssm::obs_step`, actor)
+//! on host buffers allocated at construction: the encoder (MLP, or the conv stack through the
+//! same im2col + GEMM code as the candle conv op), the RSSM transition from (stoch, action,
+//! deter) with the `is_first` reset, the posterior head over [deter, embed], the one-hot
+//! Gumbel-max sample kept as indices (the Linears over [stoch, ·] sum 32 weight rows), the
+//! actor MLP on [stoch, deter] and the truncated-normal action: its mean, or a sample.
+//!
+//! Random draws are those of the candle path, in the same order (groups·classes uniforms for
+//! the sample, then, when exploring, `action` normals as Box-Muller pairs), so an acting
+//! trajectory is the same function of the seed on both paths.
+
+use candle_core::{bail, Result};
+
+use super::conv::{conv2d_chunk, conv_shape, ConvShape};
+use super::math::{sigmoid, tanh};
+use super::plan::{copy_into, elu_inplace, sample_idx, Dense, DeterNet, MlpNet};
+use crate::dist::TruncNormal;
+use crate::layers::{Conv2d, Linear, LnGru, Mlp};
+use crate::rng::Rng;
+
+/// The encoder's candle layers.
+pub enum EncoderLayers<'a> {
+    /// Conv + ELU layers on one (channels, height, width) image, flattened C, H, W at the end.
+    Cnn {
+        convs: &'a [Conv2d],
+        input: [usize; 3],
+    },
+    /// An MLP without output layer on the state vector.
+    Mlp(&'a Mlp),
+}
+
+/// The candle layers one acting step reads (views of the variables).
+pub struct ActLayers<'a> {
+    pub encoder: EncoderLayers<'a>,
+    pub img_in: &'a Linear,
+    pub cell: &'a LnGru,
+    pub obs_out: &'a Linear,
+    pub obs_dist: &'a Linear,
+    pub groups: usize,
+    pub classes: usize,
+    /// The actor's hidden MLP and its mean and std heads.
+    pub actor: &'a Mlp,
+    pub actor_mean: &'a Linear,
+    pub actor_std: &'a Linear,
+    pub min_std: f32,
+}
+
+/// A conv2d layer of one sample on the host.
+struct ConvNet {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    shape: ConvShape,
+}
+
+enum EncoderNet {
+    Cnn(Vec<ConvNet>),
+    Mlp(MlpNet),
+}
+
+/// The acting state carried between steps: the last posterior and the action sent.
+#[derive(Clone, Debug)]
+pub struct ActLatent {
+    pub deter: Vec<f32>,
+    /// The class index of each group of the one-hot stoch (meaningless while `zero_stoch`).
+    pub stoch: Vec<u32>,
+    /// The initial state's stoch is all zeros, which no index list can say.
+    pub zero_stoch: bool,
+    pub action: Vec<f32>,
+}
+
+/// The acting network's host weights and every buffer of a step.
+pub struct ActNet {
+    encoder: EncoderNet,
+    trans: DeterNet,
+    obs_out: Dense,
+    obs_dist: Dense,
+    actor: MlpNet,
+    mean: Dense,
+    std: Dense,
+    min_std: f32,
+    embed: usize,
+    /// Encoder activations (ping-pong) and the im2col scratch.
+    enc: [Vec<f32>; 2],
+    cols: Vec<f32>,
+    x: Vec<f32>,
+    parts: Vec<f32>,
+    normed: Vec<f32>,
+    next: Vec<f32>,
+    y: Vec<f32>,
+    logits: Vec<f32>,
+    u: Vec<f32>,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+    mu: Vec<f32>,
+    sd: Vec<f32>,
+    eps: Vec<f32>,
+}
+
+impl ActNet {
+    pub fn new(l: &ActLayers) -> Result<Self> {
+        let (encoder, embed, enc_len, cols_len) = match &l.encoder {
+            EncoderLayers::Cnn { convs, input } => {
+                let mut nets = Vec::with_capacity(convs.len());
+                let (mut dims, mut widest, mut cols) = (*input, 0, 0);
+                for c in convs.iter() {
+                    let [ch, h, w] = dims;
+                    let shape = conv_shape(&[1, ch, h, w], c.w.dims(), c.stride)?;
+                    let (o, ho, wo) = shape.out_dims();
+                    dims = [o, ho, wo];
+                    widest = widest.max(shape.out_len());
+                    cols = cols.max(shape.cols_len());
+                    nets.push(ConvNet {
+                        w: vec![0.0; c.w.elem_count()],
+                        b: vec![0.0; c.b.elem_count()],
+                        shape,
+                    });
+                }
+                let embed = dims.iter().product();
+                (EncoderNet::Cnn(nets), embed, widest, cols)
+            }
+            EncoderLayers::Mlp(m) => {
+                let net = MlpNet::new(m)?;
+                let u = net.units();
+                (EncoderNet::Mlp(net), u, u, 0)
+            }
+        };
+        let trans = DeterNet::new(l.img_in, l.cell, l.groups, l.classes)?;
+        let actor = MlpNet::new(l.actor)?;
+        let (d, stoch, a) = (trans.deter, l.groups * l.classes, trans.action);
+        if l.obs_out.in_dim() != d + embed {
+            bail!(
+                "acting: obs_out takes {} inputs, deter + embed is {}",
+                l.obs_out.in_dim(),
+                d + embed
+            );
+        }
+        let units = actor.units();
+        let mut net = ActNet {
+            enc: [vec![0.0; enc_len], vec![0.0; enc_len]],
+            cols: vec![0.0; cols_len],
+            x: vec![0.0; trans.hidden],
+            parts: vec![0.0; 3 * d],
+            normed: vec![0.0; 3 * d],
+            next: vec![0.0; d],
+            y: vec![0.0; l.obs_out.out_dim()],
+            logits: vec![0.0; stoch],
+            u: vec![0.0; stoch],
+            h1: vec![0.0; units],
+            h2: vec![0.0; units],
+            mu: vec![0.0; a],
+            sd: vec![0.0; a],
+            eps: vec![0.0; a],
+            encoder,
+            trans,
+            obs_out: Dense::from_linear(l.obs_out)?,
+            obs_dist: Dense::from_linear(l.obs_dist)?,
+            actor,
+            mean: Dense::from_linear(l.actor_mean)?,
+            std: Dense::from_linear(l.actor_std)?,
+            min_std: l.min_std,
+            embed,
+        };
+        net.copy_weights(l)?;
+        Ok(net)
+    }
+
+    /// Copies the current weights of the same layers into the host buffers (no allocation).
+    /// Measured (`cargo bench -p reverie --bench update -- act`, 1 thread): ~0.4 ms for the cpu
+    /// presets, ~3 ms for the reference pixel model (3.8 M parameters), once per update.
+    pub fn copy_weights(&mut self, l: &ActLayers) -> Result<()> {
+        match (&mut self.encoder, &l.encoder) {
+            (EncoderNet::Cnn(nets), EncoderLayers::Cnn { convs, .. }) => {
+                for (n, c) in nets.iter_mut().zip(convs.iter()) {
+                    copy_into(&c.w, &mut n.w)?;
+                    copy_into(&c.b, &mut n.b)?;
+                }
+            }
+            (EncoderNet::Mlp(n), EncoderLayers::Mlp(m)) => n.copy_from(m)?,
+            _ => bail!("acting: the encoder kind changed"),
+        }
+        self.trans.copy_from(l.img_in, l.cell)?;
+        self.obs_out.copy_from(l.obs_out)?;
+        self.obs_dist.copy_from(l.obs_dist)?;
+        self.actor.copy_from(l.actor)?;
+        self.mean.copy_from(l.actor_mean)?;
+        self.std.copy_from(l.actor_std)?;
+        self.min_std = l.min_std;
+        Ok(())
+    }
+
+    /// The state before the first observation (zeros, as `Rssm::initial`).
+    pub fn initial(&self) -> ActLatent {
+        ActLatent {
+            deter: vec![0.0; self.trans.deter],
+            stoch: vec![0; self.trans.groups],
+            zero_stoch: true,
+            action: vec![0.0; self.trans.action],
+        }
+    }
+
+    /// One step from the pre-processed observation `obs` (C·H·W pixels or the state vector):
+    /// posterior update of `s`, then the actor's sample (`explore`) or mean into `s.action`.
+    pub fn step(
+        &mut self,
+        obs: &[f32],
+        is_first: bool,
+        explore: bool,
+        rng: &mut Rng,
+        s: &mut ActLatent,
+    ) {
+        let ActNet {
+            encoder,
+            trans,
+            obs_out,
+            obs_dist,
+            actor,
+            mean,
+            std,
+            min_std,
+            embed,
+            enc,
+            cols,
+            x,
+            parts,
+            normed,
+            next,
+            y,
+            logits,
+            u,
+            h1,
+            h2,
+            mu,
+            sd,
+            eps,
+        } = self;
+        if is_first {
+            s.deter.fill(0.0);
+            s.action.fill(0.0);
+            s.zero_stoch = true;
+        }
+        let [e0, e1] = enc;
+        let emb: &[f32] = match encoder {
+            EncoderNet::Cnn(nets) => {
+                let (mut src, mut dst) = (e0, e1);
+                for (i, c) in nets.iter().enumerate() {
+                    let input: &[f32] = if i == 0 { obs } else { &src[..] };
+                    let out = &mut dst[..c.shape.out_len()];
+                    conv2d_chunk(&c.shape, input, &c.w, &c.b, out, cols, &mut []);
+                    elu_inplace(out);
+                    std::mem::swap(&mut src, &mut dst);
+                }
+                &src[..*embed]
+            }
+            EncoderNet::Mlp(m) => m.hidden_dense(obs, 1, e0, e1),
+        };
+        let stoch = (!s.zero_stoch).then_some(&s.stoch[..]);
+        trans.step(stoch, &s.action, &s.deter, 1, x, parts, normed, next);
+        // Posterior logits from [deter, embed], and the sample.
+        let d = trans.deter;
+        y.copy_from_slice(&obs_out.b);
+        obs_out.gemm_rows(next, 1, 0, d, y);
+        obs_out.gemm_rows(emb, 1, d, *embed, y);
+        elu_inplace(y);
+        obs_dist.affine(y, 1, logits);
+        for v in u.iter_mut() {
+            *v = rng.uniform();
+        }
+        sample_idx(logits, u, trans.classes, &mut s.stoch);
+        s.zero_stoch = false;
+        s.deter.copy_from_slice(next);
+        // The actor on [stoch, deter]: μ = tanh(mean), σ = 2·sigmoid(std/2) + min_std.
+        let h = actor.hidden_onehot(&s.stoch, &s.deter, 1, trans.groups, trans.classes, h1, h2);
+        mean.affine(h, 1, mu);
+        std.affine(h, 1, sd);
+        if explore {
+            rng.normal_fill(eps);
+        }
+        let (lo, hi) = (
+            (-1.0 + TruncNormal::EPS) as f32,
+            (1.0 - TruncNormal::EPS) as f32,
+        );
+        for (((a, &m), &sv), &e) in s.action.iter_mut().zip(&*mu).zip(&*sd).zip(&*eps) {
+            let m = tanh(m);
+            *a = if explore {
+                let sv = 2.0 * sigmoid(0.5 * sv) + *min_std;
+                (m + sv * e).clamp(lo, hi)
+            } else {
+                m
+            };
+        }
+    }
+}
