@@ -415,11 +415,43 @@ def parts_fixture(seed):
 
 
 # ---------------------------------------------------------------- benchmark (reference shapes)
+def act_bench(P, steps, reps, threads):
+    """One acting step (batch 1, exploring, no autograd): encoder, obs_step with the is_first
+    reset, posterior sample, actor sample; the twin of `cargo bench -p reverie --bench update --
+    act --preset urlb-pixels` (per-step ms of blocks of `steps` steps, median over blocks)."""
+    import statistics
+    import time
+    obs = [torch.rand(1, 3, 64, 64) - 0.5 for _ in range(steps)]
+
+    def block():
+        stoch, deter, a = torch.zeros(1, STOCH), torch.zeros(1, R["deter"]), torch.zeros(1, A)
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            for i, o in enumerate(obs):
+                keep = 0.0 if i == 0 else 1.0
+                stoch, deter, a = stoch * keep, deter * keep, a * keep
+                embed = encoder(P, "pixels", o)
+                deter = gru(P, F.elu(lin(P, "rssm.img_in", torch.cat([stoch, a], -1))), deter)
+                y = F.elu(lin(P, "rssm.obs_out", torch.cat([deter, embed], -1)))
+                stoch = st_sample(lin(P, "rssm.obs_dist", y).reshape(1, S, C), torch.rand(1, S, C)).reshape(1, STOCH)
+                mean, std = actor_dist(P, torch.cat([stoch, deter], -1))
+                a = trunc_sample(mean, std, torch.randn(1, A))
+                a.numpy()  # the action leaves the model, as the Rust path's Vec
+        return (time.perf_counter() - t0) * 1e3 / steps
+
+    block()
+    ts = [block() for _ in range(reps)]
+    print(json.dumps(dict(fw="torch", bench="act_step", variant="urlb-pixels", threads=str(threads),
+                          median_ms=round(statistics.median(ts), 4), min_ms=round(min(ts), 4), reps=len(ts),
+                          all_ms=[round(x, 4) for x in ts])), flush=True)
+
+
 def bench(argv):
-    """bench wm|ac [--batch 50] [--seq 50] [--threads 2] [--reps 3] [--warmup 1]: one world-model
-    update (forward, backward, clip 100, decay, Adam) or one actor-critic update (imagination
-    H=15 from all B*T posterior states, actor and critic steps) at the reference sizes, in fp32
-    eager mode (the reference itself runs fp16 autocast, which the CPU does not accelerate)."""
+    """bench wm|ac|act [--batch 50] [--seq 50] [--threads 2] [--reps 3] [--warmup 1] [--steps 100]:
+    one world-model update (forward, backward, clip 100, decay, Adam), one actor-critic update
+    (imagination H=15 from all B*T posterior states, actor and critic steps) or one acting step
+    (`act_bench`) at the reference sizes, in fp32 eager mode (the reference itself runs fp16
+    autocast, which the CPU does not accelerate)."""
     import resource
     import statistics
     import time
@@ -443,6 +475,8 @@ def bench(argv):
     g = torch.Generator().manual_seed(0)
     W = make_weights("pixels", g)
     P = {k: v.clone().requires_grad_(True) for k, v in W.items()}
+    if which == "act":
+        return act_bench(P, int(opt.get("steps", 100)), reps, threads)
     group = lambda pre: [P[k] for k in P if k.startswith(pre)]
 
     class RefOpt:  # the reference's Optimizer: clip, multiplicative decay, Adam(eps 1e-5)

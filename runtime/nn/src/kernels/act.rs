@@ -167,8 +167,9 @@ impl ActNet {
     }
 
     /// Copies the current weights of the same layers into the host buffers (no allocation).
-    /// Measured (`cargo bench -p reverie --bench update -- act`, 1 thread): ~0.4 ms for the cpu
-    /// presets, ~3 ms for the reference pixel model (3.8 M parameters), once per update.
+    /// Measured (`cargo bench -p reverie --bench update -- act`, 1 thread, load ≈ 5 on 2 vCPUs):
+    /// 0.10 ms (cpu-state), 0.24 ms (cpu), 1.5–2.0 ms (urlb-pixels, ≈ 3 M parameters); once per
+    /// update, which takes seconds.
     pub fn copy_weights(&mut self, l: &ActLayers) -> Result<()> {
         match (&mut self.encoder, &l.encoder) {
             (EncoderNet::Cnn(nets), EncoderLayers::Cnn { convs, .. }) => {
