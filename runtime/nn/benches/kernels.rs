@@ -16,9 +16,9 @@ use std::time::Instant;
 use candle_core::{DType, Device, Result, Tensor};
 use reverie_nn::dist::{categorical_kl, onehot_sample, onehot_st};
 use reverie_nn::kernels::{self, gemm::Mat};
-use reverie_nn::layers::{elu, linear_elu, sigmoid};
+use reverie_nn::layers::{elu, sigmoid};
 use reverie_nn::{
-    Adam, AdamConfig, Conv2d, ConvTranspose2d, Linear, LnGru, Mlp, ParamStore, Rng, Vb,
+    Adam, AdamConfig, Conv2d, ConvTranspose2d, Linear, LnGru, Mlp, ParamStore, Rng, ScanLinear, Vb,
 };
 
 const S: usize = 32;
@@ -241,6 +241,15 @@ fn w1layers(a: &Args, mode: &str) -> Result<()> {
 // ---------------------------------------------------------------------------------------------
 // W2–W4: RSSM, heads, actor
 
+struct Steps {
+    img_in: ScanLinear,
+    gru: ScanLinear,
+    img_out: ScanLinear,
+    img_dist: ScanLinear,
+    obs_out: ScanLinear,
+    obs_dist: ScanLinear,
+}
+
 struct Rssm {
     img_in: Linear,
     cell: LnGru,
@@ -270,20 +279,33 @@ impl Rssm {
     }
 
     /// (deter, prior logits (B, S, C), sample (B, STOCH) if asked; `st`: straight-through).
+    /// The Linears for the steps of one scan (weight gradients summed once over the scan).
+    fn steps(&self) -> Steps {
+        Steps {
+            img_in: self.img_in.scan(),
+            gru: self.cell.lin.scan(),
+            img_out: self.img_out.scan(),
+            img_dist: self.img_dist.scan(),
+            obs_out: self.obs_out.scan(),
+            obs_dist: self.obs_dist.scan(),
+        }
+    }
+
     fn img_step(
         &self,
+        l: &Steps,
         stoch: &Tensor,
         deter: &Tensor,
         action: &Tensor,
         sample: Option<bool>,
         rng: &mut Rng,
     ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
-        let l = &self.img_in;
-        let x = linear_elu(&Tensor::cat(&[stoch, action], 1)?, &l.w, l.b.as_ref())?;
-        let deter = self.cell.forward(&x, deter)?;
-        let o = &self.img_out;
-        let y = linear_elu(&deter, &o.w, o.b.as_ref())?;
-        let logits = self.img_dist.forward(&y)?;
+        let x = l.img_in.forward_elu(&Tensor::cat(&[stoch, action], 1)?)?;
+        let deter = self
+            .cell
+            .gates(&l.gru.forward(&Tensor::cat(&[&x, deter], 1)?)?, deter)?;
+        let y = l.img_out.forward_elu(&deter)?;
+        let logits = l.img_dist.forward(&y)?;
         let b = logits.dim(0)?;
         let g = logits.reshape((b, S, C))?;
         let st = match sample {
@@ -301,10 +323,15 @@ impl Rssm {
         Ok((deter, g, st))
     }
 
-    fn obs_step(&self, deter: &Tensor, embed: &Tensor, rng: &mut Rng) -> Result<(Tensor, Tensor)> {
-        let o = &self.obs_out;
-        let y = linear_elu(&Tensor::cat(&[deter, embed], 1)?, &o.w, o.b.as_ref())?;
-        let logits = self.obs_dist.forward(&y)?;
+    fn obs_step(
+        &self,
+        l: &Steps,
+        deter: &Tensor,
+        embed: &Tensor,
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Tensor)> {
+        let y = l.obs_out.forward_elu(&Tensor::cat(&[deter, embed], 1)?)?;
+        let logits = l.obs_dist.forward(&y)?;
         let b = logits.dim(0)?;
         let g = logits.reshape((b, S, C))?;
         let u = rng.uniform_tensor((b, S, C), 0.0, 1.0, logits.device())?;
@@ -349,9 +376,10 @@ fn w2(a: &Args, mode: &str) -> Result<()> {
     let forward = |rng: &mut Rng| -> Result<Tensor> {
         let (mut d, mut s) = (deter0.clone(), stoch0.clone());
         let (mut priors, mut posts) = (Vec::new(), Vec::new());
+        let l = rssm.steps();
         for i in 0..t {
-            let (dn, prior, _) = rssm.img_step(&s, &d, &action.get(i)?, None, rng)?;
-            let (post, st) = rssm.obs_step(&dn, &embed.get(i)?, rng)?;
+            let (dn, prior, _) = rssm.img_step(&l, &s, &d, &action.get(i)?, None, rng)?;
+            let (post, st) = rssm.obs_step(&l, &dn, &embed.get(i)?, rng)?;
             d = dn;
             s = st;
             priors.push(prior);
@@ -422,14 +450,15 @@ fn w3(a: &Args, mode: &str) -> Result<()> {
         let (mut d, mut s) = (deter0.clone(), stoch0.clone());
         let mut feats = vec![Tensor::cat(&[&s, &d], 1)?];
         let mut ents = Vec::new();
+        let (l, pi) = (rssm.steps(), actor.scan());
         for _ in 0..h {
-            let out = actor.forward(&feats.last().unwrap().detach())?;
+            let out = pi.forward(&feats.last().unwrap().detach())?;
             let mean = out.narrow(1, 0, ACT)?.tanh()?;
             let std = ((sigmoid(&(out.narrow(1, ACT, ACT)? * 0.5)?)? * 2.0)? + 0.1)?;
             let eps = rng.normal_tensor((n, ACT), &dev)?;
             let act = (&mean + (&std * eps)?)?.clamp(-1f32, 1f32)?;
             ents.push(std.log()?.sum(1)?);
-            let (dn, _, st) = rssm.img_step(&s, &d, &act, Some(true), rng)?;
+            let (dn, _, st) = rssm.img_step(&l, &s, &d, &act, Some(true), rng)?;
             d = dn;
             s = st.unwrap();
             feats.push(Tensor::cat(&[&s, &d], 1)?);
@@ -508,8 +537,9 @@ fn w4(a: &Args, mode: &str) -> Result<()> {
                 .clamp(-1f32, 1f32)?;
             let (mut d, mut s) = (d0.clone(), s0.clone());
             let mut feats = Vec::with_capacity(h);
+            let l = rssm.steps();
             for t in 0..h {
-                let (dn, _, st) = rssm.img_step(&s, &d, &acts.get(t)?, Some(false), rng)?;
+                let (dn, _, st) = rssm.img_step(&l, &s, &d, &acts.get(t)?, Some(false), rng)?;
                 d = dn;
                 s = st.unwrap();
                 feats.push(Tensor::cat(&[&s, &d], 1)?);

@@ -39,38 +39,28 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
 /// `x @ w + b` with `w` stored (in, out) — no transposed view in the graph (candle.md §6.4).
 /// Accepts any rank >= 2; leading dimensions are flattened.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let dims = x.dims().to_vec();
-    let (inp, out) = w.dims2()?;
-    let lead: usize = dims[..dims.len() - 1].iter().product();
-    let x2 = if dims.len() == 2 {
-        x.clone()
-    } else {
-        x.reshape((lead, inp))?
-    };
-    let y = if kernels::applies(&x2) {
-        kernels::linear2d(&x2, w, b)?
-    } else {
-        let y = x2.matmul(w)?;
-        match b {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+    rowwise(x, |x| {
+        if kernels::applies(x) {
+            return kernels::linear2d(x, w, b);
         }
-    };
-    if dims.len() == 2 {
-        Ok(y)
-    } else {
-        let mut od = dims[..dims.len() - 1].to_vec();
-        od.push(out);
-        y.reshape(od)
-    }
+        let y = x.matmul(w)?;
+        match b {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    })
 }
 
-/// `ELU(x @ w + b)`; the bias add and the ELU run as one fused kernel when the kernels are on.
-pub fn linear_elu(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    match b {
-        Some(b) if kernels::applies(x) => kernels::bias_elu(&linear(x, w, None)?, b),
-        _ => elu(&linear(x, w, b)?),
+/// `f` on x flattened to 2-D (rows, last dim), its result given x's leading dimensions back.
+fn rowwise(x: &Tensor, f: impl FnOnce(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    if x.rank() == 2 {
+        return f(x);
     }
+    let (lead, last) = x.dims().split_at(x.rank() - 1);
+    let y = f(&x.reshape((lead.iter().product::<usize>(), last[0]))?)?;
+    let mut od = lead.to_vec();
+    od.push(y.dim(1)?);
+    y.reshape(od)
 }
 
 /// Layer norm over the last dimension from differentiable primitives (biased variance, as torch).
@@ -127,11 +117,54 @@ impl Linear {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         linear(x, &self.w, self.b.as_ref())
     }
+    /// This Linear for the steps of one scan.
+    pub fn scan(&self) -> ScanLinear {
+        ScanLinear::new(&self.w, self.b.as_ref())
+    }
     pub fn in_dim(&self) -> usize {
         self.w.dims()[0]
     }
     pub fn out_dim(&self) -> usize {
         self.w.dims()[1]
+    }
+}
+
+/// A Linear applied at every step of a recurrent scan (make one per scan). With the kernels on,
+/// its weight and bias gradients are computed once over all steps when the backward pass
+/// reaches the last of them ([`kernels::ScanGrads`]), so every step's output must reach the loss.
+#[derive(Clone, Debug)]
+pub struct ScanLinear {
+    w: Tensor,
+    b: Option<Tensor>,
+    grads: kernels::ScanGrads,
+}
+
+impl ScanLinear {
+    /// `w` (in, out), `b` (out).
+    pub fn new(w: &Tensor, b: Option<&Tensor>) -> Self {
+        ScanLinear {
+            w: w.clone(),
+            b: b.cloned(),
+            grads: kernels::ScanGrads::new(),
+        }
+    }
+
+    /// `x @ w + b`, x (..., in).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !kernels::applies(x) {
+            return linear(x, &self.w, self.b.as_ref());
+        }
+        rowwise(x, |x| self.grads.step(x, &self.w, self.b.as_ref()))
+    }
+
+    /// ELU(x @ w + b); with the kernels on, the bias add and the ELU are one fused op.
+    pub fn forward_elu(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.b {
+            Some(b) if kernels::applies(x) => {
+                kernels::bias_elu(&rowwise(x, |x| self.grads.step(x, &self.w, None))?, b)
+            }
+            _ => elu(&self.forward(x)?),
+        }
     }
 }
 
@@ -165,9 +198,35 @@ impl Mlp {
 
     /// Hidden features after the last ELU layer.
     pub fn hidden(&self, x: &Tensor) -> Result<Tensor> {
+        self.scan().hidden(x)
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.scan().forward(x)
+    }
+
+    /// This MLP for the steps of one scan (see [`ScanLinear`]).
+    pub fn scan(&self) -> ScanMlp {
+        ScanMlp {
+            layers: self.layers.iter().map(Linear::scan).collect(),
+            out: self.out.as_ref().map(Linear::scan),
+        }
+    }
+}
+
+/// An [`Mlp`] applied at every step of a scan, its gradients summed once over the steps.
+#[derive(Clone, Debug)]
+pub struct ScanMlp {
+    layers: Vec<ScanLinear>,
+    out: Option<ScanLinear>,
+}
+
+impl ScanMlp {
+    /// Hidden features after the last ELU layer.
+    pub fn hidden(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for l in &self.layers {
-            h = linear_elu(&h, &l.w, l.b.as_ref())?;
+            h = l.forward_elu(&h)?;
         }
         Ok(h)
     }
@@ -267,13 +326,19 @@ impl LnGru {
     pub fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
         ln_gru_step(self, x, h)
     }
+    /// The cell after its Linear: `lin_out` = lin([x, h]) (N, 3·size) → the new h.
+    pub fn gates(&self, lin_out: &Tensor, h: &Tensor) -> Result<Tensor> {
+        ln_gru_gates(self, lin_out, h)
+    }
 }
 
 pub fn ln_gru_step(cell: &LnGru, x: &Tensor, h: &Tensor) -> Result<Tensor> {
+    ln_gru_gates(cell, &cell.lin.forward(&Tensor::cat(&[x, h], 1)?)?, h)
+}
+
+fn ln_gru_gates(cell: &LnGru, lin_out: &Tensor, h: &Tensor) -> Result<Tensor> {
     let n = cell.size;
-    let parts = cell
-        .ln
-        .forward(&cell.lin.forward(&Tensor::cat(&[x, h], 1)?)?)?;
+    let parts = cell.ln.forward(lin_out)?;
     if kernels::applies(&parts) {
         return kernels::gru_gates(&parts, h, cell.update_bias);
     }

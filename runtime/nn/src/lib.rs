@@ -15,7 +15,7 @@ pub mod params;
 pub mod rng;
 
 pub use candle_core;
-pub use layers::{Conv2d, ConvTranspose2d, LayerNorm, Linear, LnGru, Mlp};
+pub use layers::{Conv2d, ConvTranspose2d, LayerNorm, Linear, LnGru, Mlp, ScanLinear, ScanMlp};
 pub use optim::{Adam, AdamConfig};
 pub use params::{Init, ParamStore, Vb};
 pub use rng::{GivenNoise, Noise, Rng};

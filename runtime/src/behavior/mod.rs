@@ -4,7 +4,7 @@
 use candle_core::{Result, Tensor, D};
 use reverie_nn::dist::{unit_normal_log_prob, TruncNormal};
 use reverie_nn::layers::sigmoid;
-use reverie_nn::{AdamConfig, Linear, Mlp, Noise, Vb};
+use reverie_nn::{AdamConfig, Linear, Mlp, Noise, ScanLinear, ScanMlp, Vb};
 use serde::{Deserialize, Serialize};
 
 use crate::model::{MlpConfig, State, WorldModel};
@@ -87,6 +87,30 @@ impl Actor {
     }
 
     pub fn dist(&self, feat: &Tensor) -> Result<TruncNormal> {
+        self.steps().dist(feat)
+    }
+
+    /// The actor for the steps of one imagined rollout (weight gradients summed once).
+    pub fn steps(&self) -> ActorSteps {
+        ActorSteps {
+            mlp: self.mlp.scan(),
+            mean: self.mean.scan(),
+            std: self.std.scan(),
+            min_std: self.min_std,
+        }
+    }
+}
+
+/// An [`Actor`] applied at every step of a rollout (see `reverie_nn::ScanLinear`).
+pub struct ActorSteps {
+    mlp: ScanMlp,
+    mean: ScanLinear,
+    std: ScanLinear,
+    min_std: f64,
+}
+
+impl ActorSteps {
+    pub fn dist(&self, feat: &Tensor) -> Result<TruncNormal> {
         let h = self.mlp.hidden(feat)?;
         let mean = self.mean.forward(&h)?.tanh()?;
         let s = self.std.forward(&h)?;
@@ -139,6 +163,7 @@ pub fn imagine(
     let mut feats = vec![wm.rssm.state_feat(&state)?];
     let mut dists = Vec::with_capacity(horizon);
     let mut actions = Vec::with_capacity(horizon);
+    let actor = actor.steps();
     for _ in 0..horizon {
         let f = feats.last().unwrap().detach();
         let d = actor.dist(&f)?;

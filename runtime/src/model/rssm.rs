@@ -3,7 +3,7 @@
 use candle_core::{Result, Tensor, D};
 use reverie_nn::dist::{onehot_sample, onehot_st};
 use reverie_nn::layers::{elu, linear};
-use reverie_nn::{Linear, LnGru, Noise, Vb};
+use reverie_nn::{Linear, LnGru, Noise, ScanLinear, Vb};
 
 use super::RssmConfig;
 
@@ -128,10 +128,21 @@ impl Rssm {
 
     /// The deterministic transition: x = ELU(img_in([z, a])), h' = GRU(x, h).
     pub fn deter_step(&self, prev: &State, action: &Tensor) -> Result<Tensor> {
-        let x = elu(&self
-            .img_in
-            .forward(&Tensor::cat(&[&prev.stoch, action], 1)?)?)?;
-        self.cell.forward(&x, &prev.deter)
+        self.deter_step_in(&self.img_in.scan(), &self.cell.lin.scan(), prev, action)
+    }
+
+    /// [`Self::deter_step`] as one step of a scan over `img_in` and the GRU's Linear.
+    fn deter_step_in(
+        &self,
+        img_in: &ScanLinear,
+        gru: &ScanLinear,
+        prev: &State,
+        action: &Tensor,
+    ) -> Result<Tensor> {
+        let x = img_in.forward_elu(&Tensor::cat(&[&prev.stoch, action], 1)?)?;
+        let h = &prev.deter;
+        self.cell
+            .gates(&gru.forward(&Tensor::cat(&[&x, h], 1)?)?, h)
     }
 
     /// Prior logits from deter, (..., deter) → (..., groups, classes).
@@ -201,6 +212,13 @@ impl Rssm {
         let e_proj = e_proj.transpose(0, 1)?.contiguous()?; // (T, B, H)
         let action_t = action.transpose(0, 1)?.contiguous()?;
         let keep_t = is_first.affine(-1.0, 1.0)?.transpose(0, 1)?.contiguous()?;
+        // The step weights' gradients are summed over the scan once, not per step.
+        let (img_in, gru, obs_h, obs_dist) = (
+            self.img_in.scan(),
+            self.cell.lin.scan(),
+            ScanLinear::new(&w_h, None),
+            self.obs_dist.scan(),
+        );
         let mut state = self.initial(b, dev)?;
         let mut stochs = Vec::with_capacity(t);
         let mut deters = Vec::with_capacity(t);
@@ -212,9 +230,9 @@ impl Rssm {
                 deter: state.deter.broadcast_mul(&keep)?,
             };
             let a = action_t.get(i)?.broadcast_mul(&keep)?;
-            let deter = self.deter_step(&prev, &a)?;
-            let y = elu(&(deter.matmul(&w_h)? + e_proj.get(i)?)?)?;
-            let logits = self.obs_dist.forward(&y)?;
+            let deter = self.deter_step_in(&img_in, &gru, &prev, &a)?;
+            let y = elu(&(obs_h.forward(&deter)? + e_proj.get(i)?)?)?;
+            let logits = obs_dist.forward(&y)?;
             let stoch = self.sample(&logits, noise, true)?;
             posts.push(logits);
             stochs.push(stoch.clone());

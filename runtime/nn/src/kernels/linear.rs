@@ -6,7 +6,10 @@
 //! GEMM each; a bias added with `broadcast_add` costs another op and a reduction node. Here:
 //! dx = gy·wᵀ only if x tracks a graph, dw = xᵀ·gy only if w does, db = column sums of gy.
 //! Mostly-zero inputs (the one-hot latents: 32 of 1024 entries are 1) take a sparse path in the
-//! forward and in dw: a sum of the weight rows of the nonzeros.
+//! forward and in dw: a sum of the weight rows of the nonzeros. In a recurrent scan,
+//! [`ScanGrads`] defers dw and db of all steps to one GEMM at the end of the backward pass.
+
+use std::sync::{Arc, Mutex};
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -81,64 +84,132 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
-fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<Grads> {
+/// dx = gy·wᵀ (gy contiguous).
+fn grad_x(x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
     let (m, k, n) = dims(x.dims(), w.dims())?;
-    let gy = gy.contiguous()?;
-    let dx = if x.track_op() {
-        let v = with_f32(w, |ws| {
-            with_f32(&gy, |gs| {
-                let mut dx = vec![0.0f32; m * k];
-                sgemm_par(m, k, n, &mut dx, k, false, Mat::rm(gs, n), Mat::t(ws, n));
-                dx
-            })
-        })??;
-        Some(from_vec(v, x.dims(), x)?)
-    } else {
-        None
-    };
-    let dw = if w.track_op() {
-        let v = with_f32(x, |xs| {
-            with_f32(&gy, |gs| {
-                let mut dw = vec![0.0f32; k * n];
-                if let Some((starts, cols)) = sparsity(xs, m, k) {
-                    // dw[j] += x[i, j]·gy[i] over the nonzeros only.
-                    for (i, gr) in gs.chunks_exact(n).enumerate() {
-                        for &j in &cols[starts[i]..starts[i + 1]] {
-                            let j = j as usize;
-                            axpy(&mut dw[j * n..(j + 1) * n], xs[i * k + j], gr);
-                        }
-                    }
-                } else {
-                    sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
-                }
-                dw
-            })
-        })??;
-        Some(from_vec(v, w.dims(), w)?)
-    } else {
-        None
-    };
-    let db = match b {
-        Some(b) if b.track_op() => {
-            let v = with_f32(&gy, |gs| {
-                let mut s = vec![0.0f32; n];
-                for r in gs.chunks_exact(n) {
-                    for (a, &c) in s.iter_mut().zip(r) {
-                        *a += c;
+    let v = with_f32(w, |ws| {
+        with_f32(gy, |gs| {
+            let mut dx = vec![0.0f32; m * k];
+            sgemm_par(m, k, n, &mut dx, k, false, Mat::rm(gs, n), Mat::t(ws, n));
+            dx
+        })
+    })??;
+    from_vec(v, x.dims(), x)
+}
+
+/// dw = xᵀ·gy (gy contiguous), over the nonzeros only when x is sparse.
+fn grad_w(x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
+    let (m, k, n) = dims(x.dims(), w.dims())?;
+    let v = with_f32(x, |xs| {
+        with_f32(gy, |gs| {
+            let mut dw = vec![0.0f32; k * n];
+            if let Some((starts, cols)) = sparsity(xs, m, k) {
+                // dw[j] += x[i, j]·gy[i] over the nonzeros only.
+                for (i, gr) in gs.chunks_exact(n).enumerate() {
+                    for &j in &cols[starts[i]..starts[i + 1]] {
+                        let j = j as usize;
+                        axpy(&mut dw[j * n..(j + 1) * n], xs[i * k + j], gr);
                     }
                 }
-                s
-            })?;
-            Some(from_vec(v, b.dims(), b)?)
+            } else {
+                sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
+            }
+            dw
+        })
+    })??;
+    from_vec(v, w.dims(), w)
+}
+
+/// db = column sums of gy (gy contiguous, (m, n)).
+fn grad_b(b: &Tensor, gy: &Tensor) -> Result<Tensor> {
+    let n = b.elem_count();
+    let v = with_f32(gy, |gs| {
+        let mut s = vec![0.0f32; n];
+        for r in gs.chunks_exact(n) {
+            for (a, &c) in s.iter_mut().zip(r) {
+                *a += c;
+            }
         }
+        s
+    })?;
+    from_vec(v, b.dims(), b)
+}
+
+fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<Grads> {
+    let gy = gy.contiguous()?;
+    let dx = x.track_op().then(|| grad_x(x, w, &gy)).transpose()?;
+    let dw = w.track_op().then(|| grad_w(x, w, &gy)).transpose()?;
+    let db = match b {
+        Some(b) if b.track_op() => Some(grad_b(b, &gy)?),
         _ => None,
     };
     Ok((dx, dw, db))
 }
 
-/// `x @ w` (x (m, k), w (k, n)).
-#[derive(Clone, Copy, Debug)]
-pub struct MatmulOp;
+/// Deferred weight gradients for a Linear applied at every step of a recurrent scan. Each
+/// step's backward computes only its dx and keeps (x, gy); the step that completes the set
+/// computes dw = Xᵀ·GY and db over all T·B rows at once: one GEMM instead of T skinny ones
+/// (inner dimension B), and one gradient buffer instead of candle's zeros + out-of-place add
+/// per step. Every step's output must reach the loss, or the set never completes.
+#[derive(Clone, Debug, Default)]
+pub struct ScanGrads(Arc<Mutex<ScanStash>>);
+
+#[derive(Debug, Default)]
+struct ScanStash {
+    /// Steps taken in the forward pass.
+    uses: usize,
+    xs: Vec<Tensor>,
+    gys: Vec<Tensor>,
+}
+
+impl ScanGrads {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn stash(&self) -> std::sync::MutexGuard<'_, ScanStash> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// One step, `x @ w (+ b)` for a 2-D x.
+    pub fn step(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+        self.stash().uses += 1;
+        apply(x, w, b, Some(self.clone()))
+    }
+
+    fn backward(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<Grads> {
+        let gy = gy.contiguous()?;
+        let dx = x.track_op().then(|| grad_x(x, w, &gy)).transpose()?;
+        let want_b = b.is_some_and(|b| b.track_op());
+        if !w.track_op() && !want_b {
+            return Ok((dx, None, None));
+        }
+        let (xs, gys) = {
+            let mut st = self.stash();
+            st.xs.push(x.detach());
+            st.gys.push(gy);
+            if st.xs.len() < st.uses {
+                return Ok((dx, None, None));
+            }
+            let all = (Tensor::cat(&st.xs, 0)?, Tensor::cat(&st.gys, 0)?);
+            st.xs.clear();
+            st.gys.clear();
+            all
+        };
+        let dw = w.track_op().then(|| grad_w(&xs, w, &gys)).transpose()?;
+        let db = match b {
+            Some(b) if b.track_op() => Some(grad_b(b, &gys)?),
+            _ => None,
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// `x @ w` (x (m, k), w (k, n)); a step of `scan` when set.
+#[derive(Clone, Debug)]
+struct MatmulOp {
+    scan: Option<ScanGrads>,
+}
 
 impl CustomOp2 for MatmulOp {
     fn name(&self) -> &'static str {
@@ -162,14 +233,19 @@ impl CustomOp2 for MatmulOp {
         _y: &Tensor,
         gy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = backward(x, w, None, gy)?;
+        let (dx, dw, _) = match &self.scan {
+            Some(s) => s.backward(x, w, None, gy)?,
+            None => backward(x, w, None, gy)?,
+        };
         Ok((dx, dw))
     }
 }
 
-/// `x @ w + b` (b (n)).
-#[derive(Clone, Copy, Debug)]
-pub struct LinearOp;
+/// `x @ w + b` (b (n)); a step of `scan` when set.
+#[derive(Clone, Debug)]
+struct LinearOp {
+    scan: Option<ScanGrads>,
+}
 
 impl CustomOp3 for LinearOp {
     fn name(&self) -> &'static str {
@@ -193,18 +269,25 @@ impl CustomOp3 for LinearOp {
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
     }
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<Grads> {
-        backward(x, w, Some(b), gy)
+        match &self.scan {
+            Some(s) => s.backward(x, w, Some(b), gy),
+            None => backward(x, w, Some(b), gy),
+        }
+    }
+}
+
+fn apply(x: &Tensor, w: &Tensor, b: Option<&Tensor>, scan: Option<ScanGrads>) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let w = w.contiguous()?;
+    match b {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp { scan }),
+        None => x.apply_op2(&w, MatmulOp { scan }),
     }
 }
 
 /// `x @ w (+ b)` for a 2-D x and a (k, n) w.
 pub fn linear2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    let x = x.contiguous()?;
-    let w = w.contiguous()?;
-    match b {
-        Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp),
-        None => x.apply_op2(&w, MatmulOp),
-    }
+    apply(x, w, b, None)
 }
 
 #[cfg(test)]
@@ -253,6 +336,57 @@ mod tests {
             let gf = grads_of(&(linear2d(&x, &w, Some(&b))? * &r)?, &[&b])?;
             let gr = grads_of(&(x.matmul(&w)?.broadcast_add(&b)? * &r)?, &[&b])?;
             assert_close(&format!("{what} db"), &gf[0], &gr[0], 1e-5)?;
+        }
+        Ok(())
+    }
+
+    /// A recurrent chain h_{t+1} = tanh(h_t·w + b + e_t) through ScanGrads steps gives the
+    /// gradients of the per-step op, also for a weight that is a view (rows of a larger
+    /// variable) and with a sparse input at every other step.
+    #[test]
+    fn kernels_scan_grads_match_per_step_gradients() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(62);
+        for (m, k, steps) in [(1, 3, 1), (16, 70, 50), (5, 128, 7)] {
+            let h0 = Var::from_tensor(&rng.normal_tensor((m, k), &dev)?)?;
+            let big = Var::from_tensor(&(rng.normal_tensor((k + 3, k), &dev)? * 0.3)?)?;
+            let b = Var::from_tensor(&rng.normal_tensor(k, &dev)?)?;
+            let es: Vec<Tensor> = (0..steps)
+                .map(|_| rng.normal_tensor((m, k), &dev))
+                .collect::<Result<_>>()?;
+            let mask = rng.uniform_tensor((m, k), 0.0, 1.0, &dev)?.lt(0.03f32)?;
+            let run = |scan: Option<&ScanGrads>| -> Result<Tensor> {
+                let w = big.narrow(0, 0, k)?;
+                let mut h = h0.as_tensor().clone();
+                let mut loss = Tensor::zeros((), candle_core::DType::F32, &dev)?;
+                for (t, e) in es.iter().enumerate() {
+                    let x = if t % 2 == 1 {
+                        mask.where_cond(&h, &h.zeros_like()?)?
+                    } else {
+                        h.clone()
+                    };
+                    let y = match scan {
+                        Some(s) => s.step(&x, &w, Some(&b))?,
+                        None => linear2d(&x, &w, Some(&b))?,
+                    };
+                    h = (y + e)?.tanh()?;
+                    loss = (loss + h.sum_all()?)?;
+                }
+                Ok(loss)
+            };
+            let what = format!("{m}x{k}, {steps} steps");
+            let fast = run(Some(&ScanGrads::new()))?;
+            let refr = run(None)?;
+            assert_close(&format!("{what} loss"), &fast, &refr, 1e-6)?;
+            let gf = grads_of(&fast, &[&h0, &big, &b])?;
+            let gr = grads_of(&refr, &[&h0, &big, &b])?;
+            for (name, f, r) in [
+                ("dh0", &gf[0], &gr[0]),
+                ("dw", &gf[1], &gr[1]),
+                ("db", &gf[2], &gr[2]),
+            ] {
+                assert_close(&format!("{what} {name}"), f, r, 1e-5)?;
+            }
         }
         Ok(())
     }
