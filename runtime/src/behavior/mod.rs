@@ -32,8 +32,25 @@ pub struct BehaviorConfig {
     pub slow_target_update: u64,
     /// Reward normalisation (momentum 1.0 = off; exploration agents use 0.95).
     pub reward_norm: RewardNormConfig,
+    #[serde(deserialize_with = "behavior_opt")]
     pub actor_opt: AdamConfig,
+    #[serde(deserialize_with = "behavior_opt")]
     pub critic_opt: AdamConfig,
+}
+
+/// A partial `actor_opt` / `critic_opt` table keeps the behaviour's defaults (lr 8e-5) for the
+/// keys it leaves out, not `AdamConfig`'s (lr 3e-4, the world model's).
+fn behavior_opt<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<AdamConfig, D::Error> {
+    use serde::de::Error;
+    let given = toml::Table::deserialize(d)?;
+    let mut table =
+        toml::Table::try_from(BehaviorConfig::default().actor_opt).map_err(D::Error::custom)?;
+    table.extend(given);
+    toml::Value::Table(table)
+        .try_into()
+        .map_err(D::Error::custom)
 }
 
 impl Default for RewardNormConfig {

@@ -86,6 +86,10 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&dir)?;
     std::fs::write(dir.join("config.resolved.toml"), toml::to_string(&cfg)?)?;
+    // A process-wide malloc setting: right for this training process, not for a library host.
+    if std::env::var_os("REVERIE_TUNE_MALLOC").is_none_or(|v| v != "0") {
+        reverie_nn::kernels::tune_allocator();
+    }
     let registry = cli.registry()?;
     let opts = RunOptions {
         dir: dir.clone(),

@@ -180,6 +180,17 @@ mod tests {
     }
 
     #[test]
+    fn partial_behavior_optimiser_tables_keep_the_behavior_defaults() {
+        let c = Config::from_toml("[agent.behavior.actor_opt]\nclip = 50.0\n").unwrap();
+        let (a, k) = (&c.agent.behavior.actor_opt, &c.agent.behavior.critic_opt);
+        assert_eq!((a.lr, a.clip, a.eps), (8e-5, 50.0, 1e-5));
+        assert_eq!((k.lr, k.clip), (8e-5, 100.0));
+        let e =
+            Config::from_toml("[agent.behavior.critic_opt]\nlearning_rate = 1.0\n").unwrap_err();
+        assert!(format!("{e:#}").contains("learning_rate"), "{e:#}");
+    }
+
+    #[test]
     fn unknown_keys_are_rejected() {
         let e = Config::from_toml("[train]\nbatchsize = 3\n").unwrap_err();
         assert!(format!("{e:#}").contains("batchsize"), "{e:#}");
