@@ -15,21 +15,15 @@ fn reverie() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_reverie"))
 }
 
-const ARGS: &[&str] = &[
+const COMMON: &[&str] = &[
     "train",
     "--preset",
     "tiny",
     "--env",
     "pointmass",
     "--quiet",
-    "--frames",
-    "1400",
     "--set",
     "train.num_seed_frames=600",
-    "--set",
-    "train.checkpoint_every_frames=200",
-    "--set",
-    "train.eval_every_frames=600",
     "--set",
     "train.num_eval_episodes=1",
     "--set",
@@ -42,9 +36,33 @@ const ARGS: &[&str] = &[
     "agent.behavior.imag_horizon=5",
 ];
 
-fn command(dir: &Path, extra: &[&str]) -> Command {
+/// 1400 frames (7 episodes of 200), a checkpoint after every episode.
+const SHORT: &[&str] = &[
+    "--frames",
+    "1400",
+    "--set",
+    "train.checkpoint_every_frames=200",
+    "--set",
+    "train.eval_every_frames=600",
+];
+
+/// 1600 frames, a checkpoint every 3 episodes, a replay of 3 episodes (300 steps): the checkpoint
+/// at 600 indexes episodes 0-2, and episode 3 (frame 800) evicts episode 0 before the next one.
+const EVICTING: &[&str] = &[
+    "--frames",
+    "1600",
+    "--set",
+    "train.checkpoint_every_frames=600",
+    "--set",
+    "train.eval_every_frames=800",
+    "--set",
+    "replay.capacity=300",
+];
+
+fn command(dir: &Path, run: &[&str], extra: &[&str]) -> Command {
     let mut c = Command::new(reverie());
-    c.args(ARGS)
+    c.args(COMMON)
+        .args(run)
         .arg("--run")
         .arg(dir)
         .args(extra)
@@ -54,8 +72,8 @@ fn command(dir: &Path, extra: &[&str]) -> Command {
     c
 }
 
-fn run_to_end(dir: &Path, extra: &[&str]) {
-    let out = command(dir, extra).output().expect("run reverie");
+fn run_to_end(dir: &Path, run: &[&str], extra: &[&str]) {
+    let out = command(dir, run, extra).output().expect("run reverie");
     assert!(
         out.status.success(),
         "reverie train failed:\n{}",
@@ -82,40 +100,29 @@ fn records(dir: &Path) -> Vec<Value> {
         .collect()
 }
 
-#[test]
-fn sigkill_and_resume_matches_an_uninterrupted_run() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    run_to_end(&a, &[]);
-
-    // Run B: kill it once a checkpoint past the seed phase exists and it is into the next
-    // episode (updates running), then resume.
-    let mut child = command(&b, &[]).spawn().unwrap();
+/// Starts a run in `dir`, waits until `ready(dir)`, lets it go on 300 ms (into the next episode,
+/// updates running) and SIGKILLs it.
+fn kill_when(dir: &Path, run: &[&str], ready: impl Fn(&Path) -> bool) {
+    let mut child = command(dir, run, &[]).spawn().unwrap();
     let t0 = Instant::now();
-    while latest_frames(&b) < 800 {
+    while !ready(dir) {
         assert!(
             t0.elapsed() < Duration::from_secs(600),
-            "no checkpoint appeared"
+            "the kill point was never reached"
         );
         if let Some(st) = child.try_wait().unwrap() {
             panic!("run finished before it could be killed: {st}");
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let ck = latest_frames(&b);
     std::thread::sleep(Duration::from_millis(300));
     child.kill().unwrap(); // SIGKILL on Unix
     child.wait().unwrap();
-    assert!(latest_frames(&b) < 1400, "the run had already finished");
-    let lines_at_kill = std::fs::read_to_string(b.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .count();
-    run_to_end(&b, &["--resume"]);
-    assert!(latest_frames(&b) >= 1400);
+}
 
-    let (ra, rb) = (records(&a), records(&b));
-    assert!(lines_at_kill > 0 && ck >= 800);
+/// Same metric records (wall clock aside) and bit-identical final weights.
+fn assert_same_run(a: &Path, b: &Path) {
+    let (ra, rb) = (records(a), records(b));
     assert_eq!(ra.len(), rb.len(), "different number of metric records");
     for (x, y) in ra.iter().zip(&rb) {
         assert_eq!(x, y, "metric records differ after resume");
@@ -127,7 +134,7 @@ fn sigkill_and_resume_matches_an_uninterrupted_run() {
             .join("agent.safetensors");
         candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap()
     };
-    let (wa, wb) = (load(&a), load(&b));
+    let (wa, wb) = (load(a), load(b));
     assert_eq!(wa.len(), wb.len());
     for (name, x) in &wa {
         let y = &wb[name];
@@ -138,4 +145,55 @@ fn sigkill_and_resume_matches_an_uninterrupted_run() {
             "{name} differs between the killed+resumed and the uninterrupted run"
         );
     }
+}
+
+fn replay_files(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir.join("replay"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn sigkill_and_resume_matches_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    run_to_end(&a, SHORT, &[]);
+
+    // Kill B once a checkpoint past the seed phase exists and it is into the next episode.
+    kill_when(&b, SHORT, |d| latest_frames(d) >= 800);
+    assert!(latest_frames(&b) < 1400, "the run had already finished");
+    let lines_at_kill = std::fs::read_to_string(b.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert!(lines_at_kill > 0);
+    run_to_end(&b, SHORT, &["--resume"]);
+    assert!(latest_frames(&b) >= 1400);
+    assert_same_run(&a, &b);
+}
+
+#[test]
+fn resume_after_an_eviction_between_checkpoints_matches() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    run_to_end(&a, EVICTING, &[]);
+
+    // Kill B after episode 3 has evicted episode 0, before the checkpoint at 1200.
+    kill_when(&b, EVICTING, |d| {
+        latest_frames(d) >= 600 && d.join("replay/ep_00000003.bin").exists()
+    });
+    assert_eq!(
+        latest_frames(&b),
+        600,
+        "killed after the next checkpoint: no eviction between checkpoints was tested"
+    );
+    run_to_end(&b, EVICTING, &["--resume"]);
+    assert_same_run(&a, &b);
+    // Evicted episodes' files are deleted once no checkpoint references them.
+    let files = replay_files(&a);
+    assert_eq!(files, replay_files(&b));
+    assert!(!files.contains(&"ep_00000000.bin".to_string()), "{files:?}");
 }

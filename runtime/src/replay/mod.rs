@@ -8,6 +8,13 @@
 //! 1M-step pixel replay (12 GB of frames) costs a few MB of RAM plus whatever page cache the OS
 //! chooses to keep.
 //!
+//! Eviction beyond capacity drops episodes from the index at once but deletes their files only
+//! once the latest durable checkpoint no longer references them ([`Replay::checkpointed`]), so a
+//! run killed after an eviction resumes with exactly the checkpoint's episodes ([`Replay::open_at`]).
+//! Ids are consecutive and evicted oldest first, so the evicted-but-kept files are the id range
+//! below the index: no list of them is kept, and the disk holds at most the checkpoint's episodes
+//! besides the index.
+//!
 //! Alignment (DreamerV2): entry t holds o_t, the action a_t that led to o_t (zeros at t = 0),
 //! the reward r_t received on entering o_t (0 at t = 0) and the discount. Sampling: an episode
 //! uniformly over episodes, a start uniformly in [0, entries − length], `is_first` only at the
@@ -106,6 +113,10 @@ pub struct Replay {
     episodes: VecDeque<EpisodeFile>,
     steps: usize,
     next_id: u64,
+    /// Files with ids in `disk_first..first_id()` were evicted but may still be on disk.
+    disk_first: u64,
+    /// First id the latest checkpoint indexes: its files are kept. None: no checkpoint.
+    pinned: Option<u64>,
 }
 
 fn offsets(spec: &ReplaySpec, n: usize) -> [usize; 5] {
@@ -149,8 +160,54 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 impl Replay {
-    /// Opens (or creates) the replay in `dir`, indexing the episodes already there.
+    /// Opens (or creates) the replay in `dir`, indexing the episodes already there (the newest
+    /// within capacity; nothing is deleted but interrupted temp files).
     pub fn open(dir: &Path, spec: ReplaySpec, capacity: usize, minlen: usize) -> Result<Self> {
+        let found = Self::scan(dir, &spec)?;
+        let next_id = found.last().map_or(0, |e| e.id + 1);
+        let mut r = Self::with_index(dir, spec, capacity, minlen, found, next_id);
+        r.evict();
+        Ok(r)
+    }
+
+    /// Opens the replay as a checkpoint recorded it: the index is exactly the episodes
+    /// `first_id..next_id` (with `first_id` None, from checkpoints that did not record it: those
+    /// below `next_id` within capacity). Files from `next_id` on, stored after the checkpoint, are
+    /// deleted; older ones stay until the next [`Replay::checkpointed`].
+    pub fn open_at(
+        dir: &Path,
+        spec: ReplaySpec,
+        capacity: usize,
+        minlen: usize,
+        first_id: Option<u64>,
+        next_id: u64,
+    ) -> Result<Self> {
+        let mut found = Self::scan(dir, &spec)?;
+        while found.last().is_some_and(|e| e.id >= next_id) {
+            let e = found.pop().unwrap();
+            fs::remove_file(&e.path)?;
+        }
+        let disk_first = found.first().map_or(next_id, |e| e.id);
+        let first = first_id.unwrap_or(disk_first);
+        found.retain(|e| e.id >= first);
+        if found.len() as u64 != next_id.saturating_sub(first) {
+            bail!(
+                "{}: the checkpoint indexes episodes {first}..{next_id}, {} of them are on disk",
+                dir.display(),
+                found.len()
+            );
+        }
+        let mut r = Self::with_index(dir, spec, capacity, minlen, found, next_id);
+        r.disk_first = disk_first;
+        r.pinned = first_id;
+        if first_id.is_none() {
+            r.evict();
+        }
+        Ok(r)
+    }
+
+    /// The episode files in `dir` by id; removes temp files of interrupted writes.
+    fn scan(dir: &Path, spec: &ReplaySpec) -> Result<Vec<EpisodeFile>> {
         fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let mut found = Vec::new();
         for e in fs::read_dir(dir)? {
@@ -169,7 +226,7 @@ impl Replay {
             let id: u64 = rest
                 .parse()
                 .with_context(|| format!("bad replay file {name}"))?;
-            let entries = Self::check_header(&e.path(), &spec)?;
+            let entries = Self::check_header(&e.path(), spec)?;
             found.push(EpisodeFile {
                 id,
                 entries,
@@ -177,22 +234,29 @@ impl Replay {
             });
         }
         found.sort_by_key(|e| e.id);
-        let next_id = found.last().map_or(0, |e| e.id + 1);
-        let mut r = Replay {
+        Ok(found)
+    }
+
+    fn with_index(
+        dir: &Path,
+        spec: ReplaySpec,
+        capacity: usize,
+        minlen: usize,
+        found: Vec<EpisodeFile>,
+        next_id: u64,
+    ) -> Self {
+        let disk_first = found.first().map_or(next_id, |e| e.id);
+        Replay {
             dir: dir.to_path_buf(),
             spec,
             capacity,
             minlen,
-            episodes: VecDeque::new(),
-            steps: 0,
+            steps: found.iter().map(|e| e.entries - 1).sum(),
+            episodes: found.into(),
             next_id,
-        };
-        for e in found {
-            r.steps += e.entries - 1;
-            r.episodes.push_back(e);
+            disk_first,
+            pinned: None,
         }
-        r.evict()?;
-        Ok(r)
     }
 
     fn check_header(path: &Path, spec: &ReplaySpec) -> Result<usize> {
@@ -241,6 +305,10 @@ impl Replay {
     pub fn next_id(&self) -> u64 {
         self.next_id
     }
+    /// The id of the oldest indexed episode (`next_id` when empty), for checkpoints.
+    pub fn first_id(&self) -> u64 {
+        self.episodes.front().map_or(self.next_id, |e| e.id)
+    }
     fn sampleable(&self) -> impl Iterator<Item = &EpisodeFile> {
         let m = self.minlen;
         self.episodes.iter().filter(move |e| e.entries > m)
@@ -250,7 +318,8 @@ impl Replay {
         self.sampleable().any(|e| e.entries >= length)
     }
 
-    /// Stores a completed episode durably (atomic write) and evicts the oldest beyond capacity.
+    /// Stores a completed episode durably (atomic write) and evicts the oldest beyond capacity
+    /// (their files are deleted unless the latest checkpoint references them).
     pub fn add_episode(&mut self, ep: &Episode) -> Result<()> {
         let n = ep.len();
         let s = &self.spec;
@@ -279,7 +348,7 @@ impl Replay {
         bytes.extend(f32_bytes(&ep.reward));
         bytes.extend(f32_bytes(&ep.discount));
         let id = self.next_id;
-        let path = self.dir.join(format!("ep_{id:08}.bin"));
+        let path = self.path(id);
         atomic_write(&path, &bytes)?;
         self.next_id += 1;
         self.steps += n.saturating_sub(1);
@@ -288,27 +357,41 @@ impl Replay {
             entries: n,
             path,
         });
-        self.evict()
+        self.evict();
+        self.delete_unreferenced()
     }
 
-    fn evict(&mut self) -> Result<()> {
+    /// Drops the oldest episodes beyond capacity from the index (not from disk).
+    fn evict(&mut self) {
         while self.steps > self.capacity && self.episodes.len() > 1 {
             let e = self.episodes.pop_front().unwrap();
             self.steps -= e.entries - 1;
-            fs::remove_file(&e.path).with_context(|| format!("evicting {}", e.path.display()))?;
+        }
+    }
+
+    /// To be called once a checkpoint recording the current `first_id`/`next_id` is durable:
+    /// evicted files it does not reference are deleted, those it does are kept from now on.
+    pub fn checkpointed(&mut self) -> Result<()> {
+        self.pinned = Some(self.first_id());
+        self.delete_unreferenced()
+    }
+
+    fn delete_unreferenced(&mut self) -> Result<()> {
+        let end = self.first_id().min(self.pinned.unwrap_or(u64::MAX));
+        while self.disk_first < end {
+            let p = self.path(self.disk_first);
+            match fs::remove_file(&p) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(e).with_context(|| format!("evicting {}", p.display()));
+                }
+                _ => self.disk_first += 1,
+            }
         }
         Ok(())
     }
 
-    /// Deletes episodes with id >= `next_id` (stored after the checkpoint being resumed).
-    pub fn truncate_to(&mut self, next_id: u64) -> Result<()> {
-        while self.episodes.back().is_some_and(|e| e.id >= next_id) {
-            let e = self.episodes.pop_back().unwrap();
-            self.steps -= e.entries - 1;
-            fs::remove_file(&e.path)?;
-        }
-        self.next_id = next_id;
-        Ok(())
+    fn path(&self, id: u64) -> PathBuf {
+        self.dir.join(format!("ep_{id:08}.bin"))
     }
 
     /// Samples `batch` windows of `length` entries (uniform episode, uniform start).
@@ -451,6 +534,48 @@ mod tests {
         assert_eq!((r.num_episodes(), r.num_steps()), (2, 20));
         assert!(!dir.path().join("ep_00000000.bin").exists());
         assert_eq!(r.read_episode(0)?.state[0], 2000.0);
+        Ok(())
+    }
+
+    #[test]
+    fn checkpointed_episodes_outlive_eviction_and_resume_exactly() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let ep = |id: u64| dir.path().join(format!("ep_{id:08}.bin"));
+        let mut r = Replay::open(dir.path(), spec(), 25, 1)?;
+        for i in 0..2 {
+            r.add_episode(&episode(i as f32, 10))?;
+        }
+        r.checkpointed()?;
+        let (first, next) = (r.first_id(), r.next_id());
+        for i in 2..4 {
+            r.add_episode(&episode(i as f32, 10))?; // evicts 0, then 1, from the index
+        }
+        assert_eq!((r.first_id(), r.num_episodes()), (2, 2));
+        assert!(
+            ep(0).exists() && ep(1).exists(),
+            "the checkpoint references them"
+        );
+        drop(r); // killed before the next checkpoint
+
+        let mut r = Replay::open_at(dir.path(), spec(), 25, 1, Some(first), next)?;
+        assert_eq!((r.first_id(), r.next_id(), r.num_steps()), (0, 2, 20));
+        assert_eq!(r.read_episode(0)?.state[0], 0.0);
+        assert!(
+            !ep(2).exists() && !ep(3).exists(),
+            "stored after the checkpoint"
+        );
+        for i in 2..4 {
+            r.add_episode(&episode(i as f32, 10))?;
+        }
+        assert!(ep(0).exists() && ep(1).exists());
+        r.checkpointed()?;
+        assert!(!ep(0).exists() && !ep(1).exists() && ep(2).exists() && ep(3).exists());
+
+        fs::remove_file(ep(2))?;
+        let e = Replay::open_at(dir.path(), spec(), 25, 1, Some(2), 4)
+            .err()
+            .unwrap();
+        assert!(format!("{e:#}").contains("on disk"), "{e:#}");
         Ok(())
     }
 

@@ -46,6 +46,9 @@ pub struct TrainState {
     pub rng: [u64; 4],
     pub rng_replay: [u64; 4],
     pub replay_next_id: u64,
+    /// The oldest episode the checkpoint's replay index holds (absent in older checkpoints).
+    #[serde(default)]
+    pub replay_first_id: Option<u64>,
     pub metrics_sizes: Vec<u64>,
     pub next_eval_frame: u64,
     pub next_ckpt_frame: u64,
@@ -165,6 +168,7 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
 }
 
 const CKPT: &str = "ckpt";
+const REPLAY: &str = "replay";
 
 impl Trainer {
     /// A new run in `opts.dir` (which must not hold a run yet), or a resumed one.
@@ -200,7 +204,7 @@ impl Trainer {
             action_dim,
         };
         let replay = Replay::open(
-            &dir.join("replay"),
+            &dir.join(REPLAY),
             rspec,
             cfg.replay.capacity,
             cfg.replay.minlen,
@@ -217,6 +221,7 @@ impl Trainer {
             rng: [0; 4],
             rng_replay: [0; 4],
             replay_next_id: 0,
+            replay_first_id: None,
             metrics_sizes: vec![],
             next_eval_frame: 0,
             next_ckpt_frame: cfg.train.checkpoint_every_frames,
@@ -307,6 +312,7 @@ impl Trainer {
         self.st.rng = self.rng.state();
         self.st.rng_replay = self.rng_replay.state();
         self.st.replay_next_id = self.replay.next_id();
+        self.st.replay_first_id = Some(self.replay.first_id());
         self.st.metrics_sizes = self.metrics.sizes()?;
         if let Ok(blob) = self.env.save() {
             let n = blob.len();
@@ -330,7 +336,8 @@ impl Trainer {
         for old in dirs.iter().rev().skip(2) {
             let _ = std::fs::remove_dir_all(ck.join(old));
         }
-        Ok(())
+        // LATEST is durable: evicted episodes only the previous checkpoint indexed can go.
+        self.replay.checkpointed()
     }
 
     /// Restores weights, optimisers, counters, RNGs, replay position, logs and the env state.
@@ -353,8 +360,15 @@ impl Trainer {
         ag.reward_norm.mag = st.reward_norm_mag;
         self.rng = Rng::from_state(st.rng);
         self.rng_replay = Rng::from_state(st.rng_replay);
-        // Episodes stored after the checkpoint belong to the lost part of the run.
-        self.replay.truncate_to(st.replay_next_id)?;
+        // The checkpoint's replay index; episodes stored after it belong to the lost part of the run.
+        self.replay = Replay::open_at(
+            &self.dir.join(REPLAY),
+            *self.replay.spec(),
+            self.cfg.replay.capacity,
+            self.cfg.replay.minlen,
+            st.replay_first_id,
+            st.replay_next_id,
+        )?;
         self.metrics.truncate(&st.metrics_sizes)?;
         if let Some(blob) = s.tensors.get("env_state") {
             self.env.load(&blob.to_vec1::<u8>()?)?;
