@@ -33,6 +33,11 @@ WORKLOADS = {
     "w2": (["w2", "--reps", "10", "--warmup", "2"], ["w2", "--reps", "10", "--warmup", "2"]),
     "w3": (["w3", "--reps", "3", "--warmup", "1"], ["w3", "--reps", "3", "--warmup", "1"]),
     "w4": (["w4", "--reps", "5", "--warmup", "1"], ["w4", "--reps", "5", "--warmup", "1"]),
+    # The reference shapes: W1 at batch 800, Dyna-MPC at 537 candidates.
+    "w1b800": (["w1", "--batch", "800", "--reps", "3", "--warmup", "1", "--skip_fwdbwd", "1"],
+               ["w1", "--batch", "800", "--reps", "3", "--warmup", "1"]),
+    "w4c537": (["w4", "--cands", "537", "--reps", "5", "--warmup", "1"],
+               ["w4", "--cands", "537", "--reps", "5", "--warmup", "1"]),
 }
 
 
