@@ -4,78 +4,29 @@
 //! ops, agree with each other and with PyTorch. One test function, because the switch is
 //! process-wide.
 
-use std::collections::HashMap;
-use std::path::PathBuf;
+mod common;
 
-use candle_core::{backprop::GradStore, Device, Tensor};
-use reverie::model::{Batch, ObsSpace, State};
-use reverie::train::dreamer::{AgentConfig, Dreamer};
-use reverie_nn::{kernels, GivenNoise, Rng};
+use std::collections::HashMap;
+
+use candle_core::{backprop::GradStore, Tensor};
+use common::{rel_err, Fixture};
+use reverie::model::State;
+use reverie_nn::kernels;
 
 /// Fixture tolerances (reference_fixtures.rs) and the kernels-vs-reference tolerance.
 const TORCH_TOL: f32 = 1e-4;
 const PATH_TOL: f32 = 1e-4;
 
-fn load(name: &str) -> (HashMap<String, Tensor>, HashMap<String, String>) {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures")
-        .join(name);
-    let bytes = std::fs::read(&path).unwrap();
-    let (_, md) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let meta = md.metadata().clone().unwrap_or_default();
-    let t = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-    (t, meta)
-}
-
-fn agent(t: &HashMap<String, Tensor>, meta: &HashMap<String, String>) -> Dreamer {
-    let cfg: AgentConfig = serde_json::from_str(&meta["config"]).unwrap();
-    let obs: ObsSpace = serde_json::from_str(&meta["obs_space"]).unwrap();
-    let a: usize = meta["action_dim"].parse().unwrap();
-    let agent = Dreamer::new(&cfg, &obs, a, &mut Rng::new(0), &Device::Cpu).unwrap();
-    agent.store.load_from(t, "w.").unwrap();
-    agent
-}
-
-fn noise(t: &HashMap<String, Tensor>) -> GivenNoise {
-    let mut v = Vec::new();
-    while let Some(x) = t.get(&format!("noise.{}", v.len())) {
-        v.push(x.clone());
-    }
-    GivenNoise::new(v)
-}
-
-fn rel(a: &Tensor, b: &Tensor) -> f32 {
-    let d = (a - b).unwrap().sqr().unwrap().sum_all().unwrap();
-    let n = b
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    let d = d.to_scalar::<f32>().unwrap().sqrt();
-    if n == 0.0 {
-        d
-    } else {
-        d / n.sqrt()
-    }
-}
-
 /// (loss, gradients by parameter name) of one fixture's world model or actor-critic.
 fn run(name: &str, fast: bool) -> (Vec<f32>, HashMap<String, Tensor>) {
     kernels::set_enabled(fast);
-    let (t, meta) = load(name);
-    let mut agent = agent(&t, &meta);
-    let mut nz = noise(&t);
+    let fx = Fixture::load(name);
+    let t = &fx.t;
+    let mut agent = fx.agent();
+    let mut nz = fx.noise();
     let mut grads: Vec<(String, GradStore)> = Vec::new();
     let losses = if name.starts_with("wm") {
-        let batch = Batch {
-            obs: t["in.obs"].clone(),
-            action: t["in.action"].clone(),
-            reward: t["in.reward"].clone(),
-            is_first: t["in.is_first"].clone(),
-        };
-        let (loss, _, m) = agent.wm.loss(&batch, &mut nz).unwrap();
+        let (loss, _, m) = agent.wm.loss(&fx.batch(), &mut nz).unwrap();
         grads.push(("".into(), loss.backward().unwrap()));
         vec![m.loss, m.kl_loss, m.obs_loss, m.reward_loss]
     } else {
@@ -110,7 +61,7 @@ fn kernels_leave_losses_and_gradients_unchanged() {
         "wm_state.safetensors",
         "ac.safetensors",
     ] {
-        let (t, _) = load(name);
+        let t = Fixture::load(name).t;
         let (lf, gf) = run(name, true);
         let (lr, gr) = run(name, false);
         for (a, b) in lf.iter().zip(&lr) {
@@ -121,9 +72,9 @@ fn kernels_leave_losses_and_gradients_unchanged() {
         }
         assert!(!gf.is_empty());
         for (p, g) in &gf {
-            let e = rel(g, &gr[p]);
+            let e = rel_err(g, &gr[p]);
             assert!(e <= PATH_TOL, "{name} grad {p}: kernels vs candle {e:.2e}");
-            let e = rel(g, &t[&format!("grad.{p}")]);
+            let e = rel_err(g, &t[&format!("grad.{p}")]);
             assert!(e <= TORCH_TOL, "{name} grad {p}: kernels vs torch {e:.2e}");
         }
     }

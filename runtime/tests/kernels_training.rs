@@ -4,12 +4,10 @@
 //! loss curves and the same final weights within float rounding. One test function, because the
 //! switch is process-wide.
 
-use std::collections::HashMap;
-use std::path::PathBuf;
+mod common;
 
-use candle_core::{Device, Tensor};
-use reverie::model::{Batch, ObsSpace};
-use reverie::train::dreamer::{AgentConfig, Dreamer};
+use candle_core::Tensor;
+use common::{rel_err, Fixture};
 use reverie_nn::{kernels, Rng};
 
 const UPDATES: usize = 30;
@@ -19,26 +17,14 @@ const TOL: f64 = 1e-5;
 /// Per-update (model, actor, critic) losses and the final weights.
 fn train(fast: bool) -> (Vec<[f32; 3]>, Vec<(String, Tensor)>) {
     kernels::set_enabled(fast);
-    let path =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/wm_state.safetensors");
-    let bytes = std::fs::read(&path).unwrap();
-    let (_, md) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let meta: HashMap<String, String> = md.metadata().clone().unwrap_or_default();
-    let t = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-    let mut cfg: AgentConfig = serde_json::from_str(&meta["config"]).unwrap();
+    let fx = Fixture::load("wm_state.safetensors");
+    let mut cfg = fx.config();
     // Learning rates raised so that 30 updates move the weights far (and any divergence grows).
     cfg.model.opt.lr = 3e-3;
     cfg.behavior.actor_opt.lr = 1e-3;
     cfg.behavior.critic_opt.lr = 1e-3;
-    let obs: ObsSpace = serde_json::from_str(&meta["obs_space"]).unwrap();
-    let a: usize = meta["action_dim"].parse().unwrap();
-    let mut agent = Dreamer::new(&cfg, &obs, a, &mut Rng::new(3), &Device::Cpu).unwrap();
-    let batch = Batch {
-        obs: t["in.obs"].clone(),
-        action: t["in.action"].clone(),
-        reward: t["in.reward"].clone(),
-        is_first: t["in.is_first"].clone(),
-    };
+    let mut agent = fx.agent_with(&cfg, &mut Rng::new(3));
+    let batch = fx.batch();
     let mut rng = Rng::new(11);
     let losses = (0..UPDATES)
         .map(|_| {
@@ -48,18 +34,6 @@ fn train(fast: bool) -> (Vec<[f32; 3]>, Vec<(String, Tensor)>) {
         })
         .collect();
     (losses, agent.store.to_tensors().unwrap())
-}
-
-fn rel(a: &Tensor, b: &Tensor) -> f64 {
-    let d = (a - b).unwrap().sqr().unwrap().sum_all().unwrap();
-    let n = b
-        .sqr()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    (d.to_scalar::<f32>().unwrap().sqrt() / n.sqrt().max(1e-12)) as f64
 }
 
 #[test]
@@ -89,7 +63,7 @@ fn kernels_leave_thirty_updates_unchanged() {
     );
     let mut worst_w = (0.0f64, String::new());
     for ((name, f), (_, r)) in wf.iter().zip(&wr) {
-        let e = rel(f, r);
+        let e = rel_err(f, r) as f64;
         if e > worst_w.0 {
             worst_w = (e, name.clone());
         }

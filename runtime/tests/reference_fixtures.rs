@@ -4,72 +4,18 @@
 //! Tolerances (both sides compute in f32): scalar losses to a relative error of 1e-5, tensors
 //! and gradients to a relative L2 error ‖candle − torch‖ / ‖torch‖ of 1e-4 per tensor.
 
-use std::collections::HashMap;
-use std::path::PathBuf;
+mod common;
 
 use candle_core::{Device, Tensor, Var};
+use common::{rel_err, Fixture};
 use reverie::behavior::{lambda_return, Actor};
-use reverie::model::{kl_balance, Batch, ObsSpace, State};
-use reverie::train::dreamer::{AgentConfig, Dreamer};
+use reverie::model::{kl_balance, State};
+use reverie::train::dreamer::AgentConfig;
 use reverie_nn::dist::onehot_st;
-use reverie_nn::{GivenNoise, ParamStore, Rng, Vb};
+use reverie_nn::{ParamStore, Rng, Vb};
 
 const LOSS_TOL: f32 = 1e-5;
 const TENSOR_TOL: f32 = 1e-4;
-
-struct Fixture {
-    t: HashMap<String, Tensor>,
-    meta: HashMap<String, String>,
-}
-
-impl Fixture {
-    fn load(name: &str) -> Fixture {
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures")
-            .join(name);
-        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        let (_, md) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-        let meta = md.metadata().clone().unwrap_or_default();
-        let t = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
-        Fixture { t, meta }
-    }
-    fn get(&self, k: &str) -> &Tensor {
-        self.t
-            .get(k)
-            .unwrap_or_else(|| panic!("fixture has no {k}"))
-    }
-    fn scalar(&self, k: &str) -> f32 {
-        self.get(k).flatten_all().unwrap().to_vec1::<f32>().unwrap()[0]
-    }
-    fn noise(&self) -> GivenNoise {
-        let mut v = Vec::new();
-        while let Some(t) = self.t.get(&format!("noise.{}", v.len())) {
-            v.push(t.clone());
-        }
-        GivenNoise::new(v)
-    }
-    fn agent(&self) -> Dreamer {
-        let cfg: AgentConfig = serde_json::from_str(&self.meta["config"]).unwrap();
-        let obs: ObsSpace = serde_json::from_str(&self.meta["obs_space"]).unwrap();
-        let a: usize = self.meta["action_dim"].parse().unwrap();
-        let agent = Dreamer::new(&cfg, &obs, a, &mut Rng::new(0), &Device::Cpu).unwrap();
-        agent.store.load_from(&self.t, "w.").unwrap();
-        agent
-    }
-}
-
-fn rel_err(got: &Tensor, want: &Tensor) -> f32 {
-    assert_eq!(got.dims(), want.dims(), "shape");
-    let d = (got - want).unwrap().sqr().unwrap().sum_all().unwrap();
-    let n = want.sqr().unwrap().sum_all().unwrap();
-    let d = d.to_scalar::<f32>().unwrap().sqrt();
-    let n = n.to_scalar::<f32>().unwrap().sqrt();
-    if n == 0.0 {
-        d
-    } else {
-        d / n
-    }
-}
 
 fn assert_close(what: &str, got: &Tensor, want: &Tensor) {
     let e = rel_err(got, want);
@@ -90,12 +36,7 @@ fn assert_scalar(what: &str, got: f32, want: f32) {
 fn world_model(name: &str) {
     let fx = Fixture::load(name);
     let agent = fx.agent();
-    let batch = Batch {
-        obs: fx.get("in.obs").clone(),
-        action: fx.get("in.action").clone(),
-        reward: fx.get("in.reward").clone(),
-        is_first: fx.get("in.is_first").clone(),
-    };
+    let batch = fx.batch();
     let mut noise = fx.noise();
     let (loss, out, m) = agent.wm.loss(&batch, &mut noise).unwrap();
     assert_eq!(
