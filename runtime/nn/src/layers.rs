@@ -205,6 +205,32 @@ impl Mlp {
         self.scan().forward(x)
     }
 
+    /// `forward` on [a, b] (concatenated on the last dimension) without forming the
+    /// concatenation or its gradient when the kernels are on: the first layer is
+    /// a·W[:a] + b·W[a:] + bias, each part through its own path (a one-hot `a`, the sparse one).
+    pub fn forward_cat(&self, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+        let first = match self.layers.first() {
+            Some(l) if kernels::applies(a) => l,
+            _ => return self.forward(&Tensor::cat(&[a, b], D::Minus1)?),
+        };
+        let (lead, ka) = a.dims().split_at(a.rank() - 1);
+        let rows = lead.iter().product::<usize>();
+        let y = kernels::linear_cat2d(
+            &a.reshape((rows, ka[0]))?,
+            &b.reshape((rows, b.dim(D::Minus1)?))?,
+            &first.w,
+        )?;
+        let h = match &first.b {
+            Some(bias) => kernels::bias_elu(&y, bias)?,
+            None => kernels::elu(&y)?,
+        };
+        let scan = self.scan();
+        let y = scan.output(&scan.hidden_from(h, 1)?)?;
+        let mut od = lead.to_vec();
+        od.push(y.dim(1)?);
+        y.reshape(od)
+    }
+
     /// This MLP for the steps of one scan (see [`ScanLinear`]).
     pub fn scan(&self) -> ScanMlp {
         ScanMlp {
@@ -224,19 +250,26 @@ pub struct ScanMlp {
 impl ScanMlp {
     /// Hidden features after the last ELU layer.
     pub fn hidden(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        for l in &self.layers {
+        self.hidden_from(x.clone(), 0)
+    }
+
+    /// The ELU layers from layer `from` on, applied to `h`.
+    fn hidden_from(&self, mut h: Tensor, from: usize) -> Result<Tensor> {
+        for l in &self.layers[from..] {
             h = l.forward_elu(&h)?;
         }
         Ok(h)
     }
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.hidden(x)?;
+    fn output(&self, h: &Tensor) -> Result<Tensor> {
         match &self.out {
-            Some(o) => o.forward(&h),
-            None => Ok(h),
+            Some(o) => o.forward(h),
+            None => Ok(h.clone()),
         }
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.output(&self.hidden(x)?)
     }
 }
 

@@ -158,17 +158,34 @@ pub fn lambda_return(
     Tensor::stack(&out, 0)
 }
 
-/// An imagined rollout: feats (H+1, N, F) (t = 0 is the start), the actor distributions at
-/// t = 0..H−1 and the actions taken.
+/// An imagined rollout: the states at t = 0..H (t = 0 is the start), which carry the dynamics'
+/// gradients; the features [stoch, deter] the actor saw, (H+1, N, F), detached; the actor
+/// distributions at t = 0..H−1 and the actions taken.
 pub struct Imagined {
+    pub states: Vec<State>,
     pub feat: Tensor,
     pub dists: Vec<TruncNormal>,
     pub actions: Vec<Tensor>,
 }
 
+impl Imagined {
+    /// `head` (an MLP on the features to one output) at every step, (H+1, N). The heads run per
+    /// step on [stoch, deter] (`Mlp::forward_cat`), so each step's gradient reaches its state
+    /// directly: no stacked or concatenated features, whose backward would allocate and add
+    /// (H+1)·N×F gradient buffers piece by piece.
+    pub fn per_step(&self, head: &Mlp) -> Result<Tensor> {
+        let v: Vec<Tensor> = self
+            .states
+            .iter()
+            .map(|s| head.forward_cat(&s.stoch, &s.deter)?.squeeze(1))
+            .collect::<Result<_>>()?;
+        Tensor::stack(&v, 0)
+    }
+}
+
 /// Rolls the prior for `horizon` steps from `start` (detached) with actions sampled from the
 /// actor on stop-gradient features (seed-code §6.2). `wm` should be a frozen view: gradients then
-/// flow from the features through the dynamics into the actions and the actor only.
+/// flow from the states through the dynamics into the actions and the actor only.
 pub fn imagine(
     wm: &WorldModel,
     actor: &Actor,
@@ -176,22 +193,24 @@ pub fn imagine(
     horizon: usize,
     noise: &mut dyn Noise,
 ) -> Result<Imagined> {
-    let mut state = start.detach();
-    let mut feats = vec![wm.rssm.state_feat(&state)?];
+    let mut states = vec![start.detach()];
+    let mut feats = vec![wm.rssm.state_feat(&states[0])?];
     let mut dists = Vec::with_capacity(horizon);
     let mut actions = Vec::with_capacity(horizon);
     let actor = actor.steps();
     for _ in 0..horizon {
-        let f = feats.last().unwrap().detach();
-        let d = actor.dist(&f)?;
+        let f = feats.last().unwrap();
+        let d = actor.dist(f)?;
         let eps = noise.normal(d.mean.dims(), f.device())?;
         let a = d.sample(&eps)?;
-        state = wm.rssm.img_step(&state, &a, noise, true)?;
-        feats.push(wm.rssm.state_feat(&state)?);
+        let state = wm.rssm.img_step(states.last().unwrap(), &a, noise, true)?;
+        feats.push(wm.rssm.state_feat(&state.detach())?);
+        states.push(state);
         dists.push(d);
         actions.push(a);
     }
     Ok(Imagined {
+        states,
         feat: Tensor::stack(&feats, 0)?,
         dists,
         actions,
@@ -238,8 +257,11 @@ pub fn ac_losses(
         .mean_all()?
         .neg()?;
     // Critic: −mean w_t log N(sg R_t; critic(sg feat_t), 1), t = 0..H−1.
-    let feat = imag.feat.narrow(0, 0, h)?.detach();
-    let v = critic.forward(&feat)?; // (H, N, 1)
+    let stack = |part: fn(&State) -> &Tensor| -> Result<Tensor> {
+        let v: Vec<Tensor> = imag.states[..h].iter().map(|s| part(s).detach()).collect();
+        Tensor::stack(&v, 0)
+    };
+    let v = critic.forward_cat(&stack(|s| &s.stoch)?, &stack(|s| &s.deter)?)?; // (H, N, 1)
     let lp = unit_normal_log_prob(&target.detach().unsqueeze(D::Minus1)?, &v, 1)?;
     let critic_loss = lp.broadcast_mul(&w.narrow(0, 0, h)?)?.mean_all()?.neg()?;
     let info = AcLosses {

@@ -10,7 +10,7 @@ pub use config::{
 };
 pub use rssm::{Observed, Rssm, State};
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use reverie_nn::dist::{categorical_entropy, categorical_kl, unit_normal_log_prob};
 use reverie_nn::layers::elu;
 use reverie_nn::{Conv2d, ConvTranspose2d, Linear, Mlp, Noise, Vb};
@@ -256,11 +256,6 @@ impl WorldModel {
         let (b, t) = (d[0], d[1]);
         let flat = obs.flatten_to(1)?;
         self.encoder.forward(&flat)?.reshape((b, t, self.embed_dim))
-    }
-
-    /// Reward head mean for (..., feat) → (...).
-    pub fn reward_mean(&self, feat: &Tensor) -> Result<Tensor> {
-        self.reward.forward(feat)?.squeeze(D::Minus1)
     }
 
     /// The world-model loss of seed-code §5.6 and the outputs later stages use.

@@ -266,9 +266,9 @@ impl Dreamer {
     ) -> Result<(Tensor, Tensor, AcLosses, Imagined)> {
         let b = &self.cfg.behavior;
         let imag = imagine(&self.wm_frozen, &self.actor, start, b.imag_horizon, noise)?;
-        let reward = self.wm_frozen.reward_mean(&imag.feat)?; // (H+1, N)
+        let reward = imag.per_step(&self.wm_frozen.reward)?; // (H+1, N): the head's mean
         let reward = self.reward_norm.apply(&reward)?;
-        let slow_value = self.slow_critic.forward(&imag.feat)?.squeeze(2)?;
+        let slow_value = imag.per_step(&self.slow_critic)?;
         let (actor_loss, critic_loss, ac) =
             ac_losses(&self.critic, &imag, &reward, &slow_value, b)?;
         Ok((actor_loss, critic_loss, ac, imag))

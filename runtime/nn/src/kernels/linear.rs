@@ -68,6 +68,12 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize
             row.copy_from_slice(b);
         }
     }
+    add_matmul(&mut y, b.is_some(), x, w, m, k, n);
+    y
+}
+
+/// y (m, n) += x @ w; `acc` false means y holds zeros (the GEMM then need not read it).
+fn add_matmul(y: &mut [f32], acc: bool, x: &[f32], w: &[f32], m: usize, k: usize, n: usize) {
     if let Some((starts, cols)) = sparsity(x, m, k) {
         for (i, yr) in y.chunks_exact_mut(n).enumerate() {
             for &j in &cols[starts[i]..starts[i + 1]] {
@@ -75,11 +81,9 @@ fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize
                 axpy(yr, x[i * k + j], &w[j * n..(j + 1) * n]);
             }
         }
-        return y;
+        return;
     }
-    let acc = b.is_some();
-    sgemm_par(m, n, k, &mut y, n, acc, Mat::rm(x, k), Mat::rm(w, n));
-    y
+    sgemm_par(m, n, k, y, n, acc, Mat::rm(x, k), Mat::rm(w, n));
 }
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
@@ -290,6 +294,58 @@ pub fn linear2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     apply(x, w, b, None)
 }
 
+/// `[x1, x2] @ w` (columns concatenated) without materialising the concatenation.
+#[derive(Clone, Debug)]
+struct LinearCatOp;
+
+impl CustomOp3 for LinearCatOp {
+    fn name(&self) -> &'static str {
+        "reverie-linear-cat"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (&[m, k1], &[m2, k2], &[kw, n]) = (l1.dims(), l2.dims(), lw.dims()) else {
+            bail!("reverie linear_cat: x1, x2 and w must be 2-D");
+        };
+        if m2 != m || k1 + k2 != kw {
+            bail!("reverie linear_cat: x1 {m}x{k1}, x2 {m2}x{k2} and w {kw}x{n}");
+        }
+        let w = cpu_slice(sw, lw)?;
+        let (w1, w2) = w.split_at(k1 * n);
+        let mut y = vec![0.0f32; m * n];
+        add_matmul(&mut y, false, cpu_slice(s1, l1)?, w1, m, k1, n);
+        add_matmul(&mut y, true, cpu_slice(s2, l2)?, w2, m, k2, n);
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+    fn bwd(&self, x1: &Tensor, x2: &Tensor, w: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<Grads> {
+        let gy = gy.contiguous()?;
+        let k1 = x1.dim(1)?;
+        let w1 = w.narrow(0, 0, k1)?;
+        let w2 = w.narrow(0, k1, x2.dim(1)?)?;
+        let dx1 = x1.track_op().then(|| grad_x(x1, &w1, &gy)).transpose()?;
+        let dx2 = x2.track_op().then(|| grad_x(x2, &w2, &gy)).transpose()?;
+        let dw = w
+            .track_op()
+            .then(|| Tensor::cat(&[grad_w(x1, &w1, &gy)?, grad_w(x2, &w2, &gy)?], 0))
+            .transpose()?;
+        Ok((dx1, dx2, dw))
+    }
+}
+
+/// `[x1, x2] @ w` for 2-D x1 (m, k1), x2 (m, k2) and w (k1 + k2, n): each part takes its own
+/// path (a one-hot x1 the sparse one), and no gradient of the concatenation is formed.
+pub fn linear_cat2d(x1: &Tensor, x2: &Tensor, w: &Tensor) -> Result<Tensor> {
+    x1.contiguous()?
+        .apply_op3(&x2.contiguous()?, &w.contiguous()?, LinearCatOp)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -384,6 +440,34 @@ mod tests {
                 ("dh0", &gf[0], &gr[0]),
                 ("dw", &gf[1], &gr[1]),
                 ("db", &gf[2], &gr[2]),
+            ] {
+                assert_close(&format!("{what} {name}"), f, r, 1e-5)?;
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn kernels_linear_cat_matches_the_concatenated_product() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(63);
+        for (m, k1, k2, n) in [(1, 1, 1, 1), (12, 1024, 200, 40), (7, 65, 3, 9)] {
+            // x1 about 3% ones as the one-hot latents (the sparse path where k1 >= 64), x2 dense.
+            let ones = rng.uniform_tensor((m, k1), 0.0, 1.0, &dev)?.lt(0.03f32)?;
+            let x1 = Var::from_tensor(&ones.to_dtype(candle_core::DType::F32)?)?;
+            let x2 = Var::from_tensor(&rng.normal_tensor((m, k2), &dev)?)?;
+            let w = Var::from_tensor(&rng.normal_tensor((k1 + k2, n), &dev)?)?;
+            let r = rng.normal_tensor((m, n), &dev)?;
+            let fast = linear_cat2d(&x1, &x2, &w)?;
+            let refr = Tensor::cat(&[x1.as_tensor(), x2.as_tensor()], 1)?.matmul(&w)?;
+            let what = format!("{m}x({k1}+{k2})x{n}");
+            assert_close(&format!("{what} fwd"), &fast, &refr, 1e-5)?;
+            let gf = grads_of(&(fast * &r)?, &[&x1, &x2, &w])?;
+            let gr = grads_of(&(refr * &r)?, &[&x1, &x2, &w])?;
+            for (name, f, r) in [
+                ("dx1", &gf[0], &gr[0]),
+                ("dx2", &gf[1], &gr[1]),
+                ("dw", &gf[2], &gr[2]),
             ] {
                 assert_close(&format!("{what} {name}"), f, r, 1e-5)?;
             }

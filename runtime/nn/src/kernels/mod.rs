@@ -44,7 +44,7 @@ use candle_core::{bail, CpuStorage, DType, Device, Layout, Result, Storage, Tens
 pub use cat::{categorical_kl, onehot_sample, onehot_st};
 pub use conv::{conv2d, conv_transpose2d};
 pub use elu::{bias_elu, elu};
-pub use linear::{linear2d, ScanGrads};
+pub use linear::{linear2d, linear_cat2d, ScanGrads};
 pub use rnn::{gru_gates, layer_norm};
 
 // 0 = unread, 1 = off, 2 = on.
