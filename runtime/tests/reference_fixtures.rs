@@ -87,7 +87,7 @@ fn actor_critic_matches_torch() {
     let mut noise = fx.noise();
     let (actor_loss, critic_loss, info, imag) = agent.ac_losses(&start, &mut noise).unwrap();
     assert_eq!(noise.remaining(), 0);
-    assert_close("imagined feat", &imag.feat, fx.get("out.feat"));
+    assert_close("imagined feat", &imag.feat().unwrap(), fx.get("out.feat"));
     assert_scalar("actor_loss", info.actor_loss, fx.scalar("out.actor_loss"));
     assert_scalar(
         "critic_loss",

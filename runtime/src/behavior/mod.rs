@@ -159,16 +159,25 @@ pub fn lambda_return(
 }
 
 /// An imagined rollout: the states at t = 0..H (t = 0 is the start), which carry the dynamics'
-/// gradients; the features [stoch, deter] the actor saw, (H+1, N, F), detached; the actor
-/// distributions at t = 0..H−1 and the actions taken.
+/// gradients; the actor distributions at t = 0..H−1 and the actions taken.
 pub struct Imagined {
     pub states: Vec<State>,
-    pub feat: Tensor,
     pub dists: Vec<TruncNormal>,
     pub actions: Vec<Tensor>,
 }
 
 impl Imagined {
+    /// The features [stoch, deter] the actor saw, (H+1, N, F), detached (for inspection; the
+    /// losses never stack them).
+    pub fn feat(&self) -> Result<Tensor> {
+        let f: Vec<Tensor> = self
+            .states
+            .iter()
+            .map(|s| Tensor::cat(&[s.stoch.detach(), s.deter.detach()], D::Minus1))
+            .collect::<Result<_>>()?;
+        Tensor::stack(&f, 0)
+    }
+
     /// `head` (an MLP on the features to one output) at every step, (H+1, N). The heads run per
     /// step on [stoch, deter] (`Mlp::forward_cat`), so each step's gradient reaches its state
     /// directly: no stacked or concatenated features, whose backward would allocate and add
@@ -194,24 +203,21 @@ pub fn imagine(
     noise: &mut dyn Noise,
 ) -> Result<Imagined> {
     let mut states = vec![start.detach()];
-    let mut feats = vec![wm.rssm.state_feat(&states[0])?];
     let mut dists = Vec::with_capacity(horizon);
     let mut actions = Vec::with_capacity(horizon);
     let actor = actor.steps();
     for _ in 0..horizon {
-        let f = feats.last().unwrap();
-        let d = actor.dist(f)?;
+        let prev = states.last().unwrap();
+        let f = wm.rssm.state_feat(&prev.detach())?;
+        let d = actor.dist(&f)?;
         let eps = noise.normal(d.mean.dims(), f.device())?;
         let a = d.sample(&eps)?;
-        let state = wm.rssm.img_step(states.last().unwrap(), &a, noise, true)?;
-        feats.push(wm.rssm.state_feat(&state.detach())?);
-        states.push(state);
+        states.push(wm.rssm.img_step(prev, &a, noise, true)?);
         dists.push(d);
         actions.push(a);
     }
     Ok(Imagined {
         states,
-        feat: Tensor::stack(&feats, 0)?,
         dists,
         actions,
     })
