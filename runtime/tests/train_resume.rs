@@ -173,6 +173,17 @@ fn sigkill_and_resume_matches_an_uninterrupted_run() {
     run_to_end(&b, SHORT, &["--resume"]);
     assert!(latest_frames(&b) >= 1400);
     assert_same_run(&a, &b);
+
+    // A flag that would change the stored config is refused with the diff, not dropped.
+    let out = command(&b, SHORT, &["--resume", "--seed", "5"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "resume with another seed ran");
+    assert!(
+        err.contains("- train.seed = 1") && err.contains("+ train.seed = 5"),
+        "{err}"
+    );
 }
 
 #[test]

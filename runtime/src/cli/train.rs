@@ -12,7 +12,7 @@ use crate::train::{Config, RunOptions, Trainer};
 
 #[derive(Args, Debug)]
 pub(super) struct TrainArgs {
-    /// A preset from configs/ (urlb-pixels, cpu, cpu-state, tiny).
+    /// A preset from configs/ (urlb-pixels, cpu, cpu-state, tiny, tiny-pixels).
     #[arg(long, default_value = "tiny")]
     preset: String,
     /// A config TOML file instead of a preset.
@@ -33,7 +33,8 @@ pub(super) struct TrainArgs {
     /// Env frames to train for (overrides the preset; with --resume, extends the run).
     #[arg(long)]
     frames: Option<u64>,
-    /// Continue the run in --run from its latest checkpoint (its stored config is used).
+    /// Continue the run in --run from its latest checkpoint with its stored config (flags that
+    /// would change it are refused; --frames may extend it).
     #[arg(long)]
     resume: bool,
     /// Override a config key, e.g. `--set train.batch_size=8` (TOML value syntax; repeatable).
@@ -44,14 +45,9 @@ pub(super) struct TrainArgs {
     quiet: bool,
 }
 
-pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
-    let mut cfg = match &a.config {
-        Some(p) => Config::from_toml(
-            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )?,
-        None => Config::preset(&a.preset)?,
-    };
-    cfg = apply_overrides(cfg, &a.set)?;
+/// Applies the flags that change the config (`--set`, `--env`, `--obs`, `--seed`).
+fn apply_flags(cfg: Config, a: &TrainArgs) -> Result<Config> {
+    let mut cfg = apply_overrides(cfg, &a.set)?;
     if let Some(e) = &a.env {
         cfg.env.id = e.clone();
     }
@@ -65,6 +61,45 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
     if let Some(s) = a.seed {
         cfg.train.seed = s;
     }
+    Ok(cfg)
+}
+
+/// The lines in which two configs' TOML forms differ, as `- old` / `+ new` pairs.
+fn config_diff(old: &Config, new: &Config) -> Result<Vec<String>> {
+    let flat = |c: &Config| -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        let mut section = String::new();
+        for line in toml::to_string(c)?.lines() {
+            if line.starts_with('[') {
+                section = line.trim_matches(['[', ']']).to_string() + ".";
+            } else if !line.trim().is_empty() {
+                out.push(format!("{section}{line}"));
+            }
+        }
+        Ok(out)
+    };
+    let (a, b) = (flat(old)?, flat(new)?);
+    let mut diff: Vec<String> = a
+        .iter()
+        .filter(|l| !b.contains(l))
+        .map(|l| format!("- {l}"))
+        .collect();
+    diff.extend(
+        b.iter()
+            .filter(|l| !a.contains(l))
+            .map(|l| format!("+ {l}")),
+    );
+    Ok(diff)
+}
+
+pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
+    let cfg = match &a.config {
+        Some(p) => Config::from_toml(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )?,
+        None => Config::preset(&a.preset)?,
+    };
+    let mut cfg = apply_flags(cfg, a)?;
     let dir = a.run.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!(
             "{}-{}-s{}",
@@ -74,7 +109,19 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
         ))
     });
     if a.resume {
-        cfg = Trainer::checkpoint_config(&dir)?;
+        // The stored config rules a resumed run; a flag that would change it is refused, not dropped.
+        let stored = Trainer::checkpoint_config(&dir)?;
+        let diff = config_diff(&stored, &apply_flags(stored.clone(), a)?)?;
+        if !diff.is_empty() {
+            bail!(
+                "--resume continues {} with the config stored in its checkpoint; these flags would \
+                 change it:\n  {}\nstart a new run (another --run) to train with them; only --frames \
+                 may change on resume",
+                dir.display(),
+                diff.join("\n  ")
+            );
+        }
+        cfg = stored;
     } else if Trainer::has_checkpoint(&dir) {
         bail!(
             "{} already holds a run; pass --resume to continue it or choose another --run",
@@ -234,5 +281,24 @@ mod tests {
         assert_eq!(c.env.obs, crate::train::config::ObsKind::Pixels);
         assert!(apply_overrides(cfg.clone(), &["train.batchsize=3".into()]).is_err());
         assert!(apply_overrides(cfg, &["train.batch_size".into()]).is_err());
+    }
+
+    #[test]
+    fn config_diff_names_the_changed_keys() {
+        let a = Config::preset("tiny").unwrap();
+        let mut b = a.clone();
+        assert!(config_diff(&a, &b).unwrap().is_empty());
+        b.train.seed = 9;
+        b.agent.model.rssm.deter = 7;
+        let d = config_diff(&a, &b).unwrap();
+        for l in [
+            "- train.seed = 1",
+            "+ train.seed = 9",
+            "- agent.model.rssm.deter = 64",
+            "+ agent.model.rssm.deter = 7",
+        ] {
+            assert!(d.contains(&l.to_string()), "{l} not in {d:?}");
+        }
+        assert_eq!(d.len(), 4, "{d:?}");
     }
 }

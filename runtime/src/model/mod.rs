@@ -61,9 +61,24 @@ impl Encoder {
                 width,
                 channels,
             } => {
+                let kernels = &cfg.encoder.cnn_kernels;
+                if kernels.is_empty() || cfg.encoder.cnn_depth == 0 {
+                    return Err(candle_core::Error::Msg(format!(
+                        "agent.model.encoder: cnn_kernels {kernels:?} and cnn_depth {} must be \
+                         non-empty and at least 1",
+                        cfg.encoder.cnn_depth
+                    )));
+                }
                 let mut convs = Vec::new();
                 let (mut c, mut h, mut w) = (*channels, *height, *width);
-                for (i, &k) in cfg.encoder.cnn_kernels.iter().enumerate() {
+                for (i, &k) in kernels.iter().enumerate() {
+                    if k == 0 || h < k || w < k {
+                        return Err(candle_core::Error::Msg(format!(
+                            "agent.model.encoder.cnn_kernels = {kernels:?} does not fit \
+                             {height}x{width} frames: layer {i} (kernel {k}, stride 2) gets \
+                             {h}x{w} inputs; use [4, 4, 4] for 32x32 and [4, 4, 4, 4] for 64x64"
+                        )));
+                    }
                     let out = cfg.encoder.cnn_depth << i;
                     convs.push(Conv2d::new(&mut vb.pp(&format!("conv{i}")), c, out, k, 2)?);
                     c = out;
@@ -111,13 +126,27 @@ pub enum Decoder {
 impl Decoder {
     fn new(vb: &mut Vb, cfg: &ModelConfig, obs: &ObsSpace, feat: usize) -> Result<Self> {
         match obs {
-            ObsSpace::Pixels { channels, .. } => {
+            ObsSpace::Pixels {
+                height,
+                width,
+                channels,
+            } => {
                 let d = cfg.decoder.cnn_depth;
-                let n = cfg.decoder.cnn_kernels.len();
+                let kernels = &cfg.decoder.cnn_kernels;
+                let n = kernels.len();
+                // Stride-2 transposed convolutions from a 1x1 map: side ← 2·(side − 1) + k.
+                let side = kernels.iter().fold(1, |s, &k| 2 * (s - 1) + k);
+                if n == 0 || d == 0 || kernels.contains(&0) || side != *height || side != *width {
+                    return Err(candle_core::Error::Msg(format!(
+                        "agent.model.decoder.cnn_kernels = {kernels:?} (cnn_depth {d}) makes \
+                         {side}x{side} frames, but the env's are {height}x{width}; use \
+                         [5, 6, 6] for 32x32 and [5, 5, 6, 6] for 64x64"
+                    )));
+                }
                 let lin = Linear::new(&mut vb.pp("lin"), feat, 32 * d, true)?;
                 let mut convs = Vec::new();
                 let mut c = 32 * d;
-                for (i, &k) in cfg.decoder.cnn_kernels.iter().enumerate() {
+                for (i, &k) in kernels.iter().enumerate() {
                     let out = if i + 1 == n {
                         *channels
                     } else {

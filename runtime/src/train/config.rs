@@ -112,6 +112,10 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("cpu", include_str!("../../../configs/cpu.toml")),
     ("cpu-state", include_str!("../../../configs/cpu-state.toml")),
     ("tiny", include_str!("../../../configs/tiny.toml")),
+    (
+        "tiny-pixels",
+        include_str!("../../../configs/tiny-pixels.toml"),
+    ),
 ];
 
 impl Config {

@@ -167,6 +167,8 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
     })
 }
 
+/// Observed steps before the open-loop prediction starts (Dreamer's report uses 5).
+pub const OPEN_LOOP_CONTEXT: usize = 5;
 const CKPT: &str = "ckpt";
 const REPLAY: &str = "replay";
 
@@ -460,6 +462,17 @@ impl Trainer {
         let _ = e.flush();
     }
 
+    /// Open-loop prediction on replayed sequences (Dreamer's report): `raw`'s first
+    /// [`OPEN_LOOP_CONTEXT`] steps observed, the rest predicted from the prior with the replayed
+    /// actions. Returns (real, predicted), both (B, T, ...) model inputs.
+    pub fn open_loop(&self, raw: &RawBatch, rng: &mut Rng) -> Result<(Tensor, Tensor)> {
+        let batch = batch_tensors(raw, &self.space, self.action_dim, &self.dev)?;
+        let context = OPEN_LOOP_CONTEXT.min(raw.length);
+        let pred = self.agent.wm_frozen.open_loop(&batch, context, rng)?;
+        Ok((batch.obs, pred))
+    }
+
+    /// Writes the open-loop strip of 4 replayed sequences (pixel runs only).
     fn report(&mut self) -> Result<()> {
         if !matches!(self.space, ObsSpace::Pixels { .. }) {
             return Ok(());
@@ -470,13 +483,9 @@ impl Trainer {
         }
         let mut rng = Rng::new(self.cfg.train.seed ^ self.frames());
         let raw = self.replay.sample(&mut rng, 4, len)?;
-        let batch = batch_tensors(&raw, &self.space, self.action_dim, &self.dev)?;
-        let pred = self
-            .agent
-            .wm_frozen
-            .open_loop(&batch, 5.min(len), &mut rng)?;
+        let (real, pred) = self.open_loop(&raw, &mut rng)?;
         let path = self.dir.join(format!("openloop_{:010}.png", self.frames()));
-        report::openloop_strip(&batch.obs, &pred, 5.min(len), &path)
+        report::openloop_strip(&real, &pred, OPEN_LOOP_CONTEXT.min(len), &path)
     }
 
     /// Runs until `num_train_frames` (at an episode end).

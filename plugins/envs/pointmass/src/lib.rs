@@ -2,9 +2,11 @@
 //! frame. It exists so that tests and smoke runs of the whole pipeline take seconds, not hours.
 //!
 //! Dynamics (per physics step, `dt` = 0.05): `v ← v + (gain·a − damping·v)·dt`, `p ← p + v·dt`,
-//! walls at ±1 stop the mass. Reward per physics step: `exp(−|p − target|² / 0.05)`, summed over
+//! walls at ±1 stop the mass. Reward per physics step: `exp(−|p − target|² / w)` (w =
+//! `reward_width`, 0.05 by default), summed over
 //! the action repeat. State observation: `[px, py, vx, vy, tx, ty]`. The target is drawn anew each
-//! episode, so a policy must read it from the observation (the frame shows it as a green disc).
+//! episode, so a policy must read it from the observation. The frame shows the target as a green
+//! disc and the mass as a larger bright amber disc on top (README: why the mass is drawn large).
 
 use reverie_sdk::{Env, Meta, Observation, PluginError, PluginResult, RvEnvSpec, Step};
 use serde::Deserialize;
@@ -13,6 +15,14 @@ const DT: f32 = 0.05;
 const GAIN: f32 = 4.0;
 const DAMPING: f32 = 1.0;
 const STATE_DIM: usize = 6;
+/// Colours of the frame: the mass, the target and the two background stripes.
+pub const MASS_RGB: [u8; 3] = [250, 200, 40];
+pub const TARGET_RGB: [u8; 3] = [60, 200, 90];
+const BACKGROUND_RGB: [[u8; 3]; 2] = [[40, 44, 52], [48, 52, 60]];
+/// Disc radii as fractions of the frame side. The mass covers ~4.5% of the frame: a marker much
+/// smaller than this carries too little reconstruction loss for a small world model to encode it.
+const MASS_RADIUS: f32 = 0.12;
+const TARGET_RADIUS: f32 = 0.09;
 
 /// Configuration (TOML); every key is optional.
 #[derive(Debug, Clone, Deserialize)]
@@ -30,6 +40,8 @@ pub struct Config {
     pub max_steps: u32,
     /// Report zero reward (pre-training).
     pub reward_free: bool,
+    /// Width w of the reward `exp(−|p − target|² / w)`; a wider one rewards approaching sooner.
+    pub reward_width: f32,
 }
 
 impl Default for Config {
@@ -41,6 +53,7 @@ impl Default for Config {
             action_repeat: 2,
             max_steps: 100,
             reward_free: false,
+            reward_width: 0.05,
         }
     }
 }
@@ -75,6 +88,12 @@ impl PointMass {
             return Err(PluginError::config(
                 "action_repeat and max_steps must be at least 1",
             ));
+        }
+        if !(cfg.reward_width > 0.0 && cfg.reward_width.is_finite()) {
+            return Err(PluginError::config(format!(
+                "reward_width must be a positive number, got {}",
+                cfg.reward_width
+            )));
         }
         if cfg.image_size == 0 && !cfg.state {
             return Err(PluginError::config(
@@ -118,24 +137,23 @@ impl PointMass {
         }
     }
 
-    /// Draws the arena (dark), the target (green) and the mass (red) into an HWC RGB frame.
+    /// Draws the arena (dark stripes), the target (green) and the mass (amber, on top) into an
+    /// HWC RGB frame.
     fn render(&self, px: &mut [u8]) {
         let n = self.cfg.image_size as usize;
         let to_px = |v: f32| (v + 1.0) * 0.5 * n as f32;
         let (mx, my) = (to_px(self.pos[0]), to_px(-self.pos[1]));
         let (tx, ty) = (to_px(self.target[0]), to_px(-self.target[1]));
-        let (rm, rt) = (0.06 * n as f32, 0.09 * n as f32);
+        let (rm, rt) = (MASS_RADIUS * n as f32, TARGET_RADIUS * n as f32);
         for y in 0..n {
             for x in 0..n {
                 let (cx, cy) = (x as f32 + 0.5, y as f32 + 0.5);
                 let rgb = if (cx - mx).powi(2) + (cy - my).powi(2) <= rm * rm {
-                    [230, 60, 50]
+                    MASS_RGB
                 } else if (cx - tx).powi(2) + (cy - ty).powi(2) <= rt * rt {
-                    [60, 200, 90]
-                } else if (x + y) % 16 < 8 {
-                    [40, 44, 52]
+                    TARGET_RGB
                 } else {
-                    [48, 52, 60]
+                    BACKGROUND_RGB[usize::from((x + y) % 16 >= 8)]
                 };
                 px[(y * n + x) * 3..][..3].copy_from_slice(&rgb);
             }
@@ -198,7 +216,7 @@ impl Env for PointMass {
                     self.vel[i] = 0.0;
                 }
             }
-            reward += (-self.distance2() / 0.05).exp();
+            reward += (-self.distance2() / self.cfg.reward_width).exp();
         }
         self.t += 1;
         self.observe(obs);
@@ -346,8 +364,10 @@ mod tests {
         })
         .unwrap();
         let count = |rgb: [u8; 3]| px.chunks(3).filter(|p| *p == rgb).count();
-        assert!(count([230, 60, 50]) > 20, "mass not drawn");
-        assert!(count([60, 200, 90]) > 20, "target not drawn");
+        // Discs of radius 0.12·64 and 0.09·64 pixels: ~185 and ~104 pixels (less any overlap).
+        let (mass, target) = (count(MASS_RGB), count(TARGET_RGB));
+        assert!((150..=220).contains(&mass), "mass covers {mass} pixels");
+        assert!(target > 20, "target covers {target} pixels");
     }
 
     #[test]
