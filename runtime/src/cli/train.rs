@@ -230,26 +230,27 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
             },
         ],
     )];
-    let losses: Vec<Series> = ["obs_loss", "reward_loss", "kl_loss"]
-        .iter()
-        .map(|k| -> Result<Series> {
-            Ok(Series {
-                label: k.to_string(),
-                points: read_series(&m, "train", "frame", k)?,
+    let train = |keys: &[&str]| -> Result<Vec<Series>> {
+        keys.iter()
+            .map(|k| {
+                Ok(Series {
+                    label: k.to_string(),
+                    points: read_series(&m, "train", "frame", k)?,
+                })
             })
-        })
-        .collect::<Result<_>>()?;
-    panels.push(("world-model losses".into(), losses));
-    let ac: Vec<Series> = ["imag_return", "critic_loss"]
-        .iter()
-        .map(|k| -> Result<Series> {
-            Ok(Series {
-                label: k.to_string(),
-                points: read_series(&m, "train", "frame", k)?,
-            })
-        })
-        .collect::<Result<_>>()?;
-    panels.push(("actor-critic".into(), ac));
+            .collect()
+    };
+    // The observation loss has its own panel: from pixels it is ~10^4 (it includes the Gaussian's
+    // constant, 0.92 per pixel value) and would flatten the reward and KL curves.
+    panels.push(("observation loss".into(), train(&["obs_loss"])?));
+    panels.push((
+        "reward and KL losses".into(),
+        train(&["reward_loss", "kl_loss"])?,
+    ));
+    panels.push((
+        "actor-critic".into(),
+        train(&["imag_return", "critic_loss"])?,
+    ));
     let out = a.out.clone().unwrap_or_else(|| a.run.join("curves.png"));
     let title = a
         .run

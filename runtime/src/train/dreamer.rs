@@ -370,8 +370,7 @@ mod tests {
     use super::*;
     use crate::model::{DecoderConfig, EncoderConfig, MlpConfig, RssmConfig};
 
-    /// A small pixel configuration (16×16 frames would not fit the kernels; use 64×64 with
-    /// narrow channels).
+    /// A small pixel configuration for 64×64 frames (the reference's kernels, narrow channels).
     pub fn tiny_cfg() -> AgentConfig {
         let mut cfg = AgentConfig::default();
         cfg.model.encoder = EncoderConfig {
@@ -429,10 +428,9 @@ mod tests {
         }
     }
 
-    fn every_trainable_variable_gets_a_gradient(obs: ObsSpace) {
+    fn every_trainable_variable_gets_a_gradient(mut cfg: AgentConfig, obs: ObsSpace) {
         let dev = Device::Cpu;
         let mut rng = Rng::new(0);
-        let mut cfg = tiny_cfg();
         // Let the reward loss reach the representation too, so all paths are exercised.
         cfg.model.reward_grad = true;
         let mut agent = Dreamer::new(&cfg, &obs, 2, &mut rng, &dev).unwrap();
@@ -470,16 +468,65 @@ mod tests {
 
     #[test]
     fn every_trainable_variable_gets_a_gradient_pixels() {
-        every_trainable_variable_gets_a_gradient(ObsSpace::Pixels {
-            height: 64,
-            width: 64,
+        every_trainable_variable_gets_a_gradient(
+            tiny_cfg(),
+            ObsSpace::Pixels {
+                height: 64,
+                width: 64,
+                channels: 3,
+            },
+        );
+    }
+
+    #[test]
+    fn every_trainable_variable_gets_a_gradient_pixels_32() {
+        let mut cfg = tiny_cfg();
+        cfg.model.encoder.cnn_kernels = vec![4, 4, 4];
+        cfg.model.decoder.cnn_kernels = vec![5, 6, 6];
+        every_trainable_variable_gets_a_gradient(
+            cfg,
+            ObsSpace::Pixels {
+                height: 32,
+                width: 32,
+                channels: 3,
+            },
+        );
+    }
+
+    #[test]
+    fn kernel_lists_that_do_not_fit_the_frame_are_named() {
+        let obs = |side| ObsSpace::Pixels {
+            height: side,
+            width: side,
             channels: 3,
-        });
+        };
+        let err = |cfg: &AgentConfig, side| {
+            Dreamer::new(cfg, &obs(side), 2, &mut Rng::new(0), &Device::Cpu)
+                .err()
+                .expect("built a model that does not fit")
+                .to_string()
+        };
+        // The reference's four layers on 32x32 frames: the encoder's last layer gets 2x2 inputs.
+        let e = err(&tiny_cfg(), 32);
+        assert!(
+            e.contains("agent.model.encoder.cnn_kernels") && e.contains("[4, 4, 4]"),
+            "{e}"
+        );
+        // A decoder that makes 32x32 frames for a 64x64 env.
+        let mut cfg = tiny_cfg();
+        cfg.model.decoder.cnn_kernels = vec![5, 6, 6];
+        let e = err(&cfg, 64);
+        assert!(
+            e.contains("agent.model.decoder.cnn_kernels") && e.contains("makes 32x32"),
+            "{e}"
+        );
+        cfg.model.decoder.cnn_kernels.clear();
+        assert!(err(&cfg, 64).contains("agent.model.decoder.cnn_kernels"));
     }
 
     #[test]
     fn every_trainable_variable_gets_a_gradient_state() {
-        every_trainable_variable_gets_a_gradient(ObsSpace::State { dim: 5 });
+        every_trainable_variable_gets_a_gradient(tiny_cfg(), ObsSpace::State { dim: 5 });
     }
 
     #[test]

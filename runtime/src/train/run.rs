@@ -607,3 +607,48 @@ impl Trainer {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The acting path (`obs_tensor`) and the training path (`batch_tensors`) turn the same HWC
+    /// frame into the same CHW input in [−0.5, 0.5] (a divergence between the two once slipped
+    /// past the pixel smoke test: the actor tolerated its offset).
+    #[test]
+    fn acting_and_training_see_a_frame_alike() {
+        let (h, w, c) = (2, 3, 3);
+        let pixels: Vec<u8> = (0..h * w * c).map(|i| (i * 15) as u8).collect();
+        let space = ObsSpace::Pixels {
+            height: h,
+            width: w,
+            channels: c,
+        };
+        let dev = Device::Cpu;
+        let obs = EnvObs {
+            pixels: pixels.clone(),
+            state: vec![],
+        };
+        let acting = obs_tensor(&obs, &space, &dev).unwrap();
+        let raw = RawBatch {
+            batch: 1,
+            length: 1,
+            pixels: pixels.clone(),
+            state: vec![],
+            action: vec![0.0; 2],
+            reward: vec![0.0],
+            discount: vec![1.0],
+            is_first: vec![1.0],
+        };
+        let training = batch_tensors(&raw, &space, 2, &dev).unwrap().obs;
+        assert_eq!(training.dims(), &[1, 1, c, h, w]);
+        let a: Vec<f32> = acting.flatten_all().unwrap().to_vec1().unwrap();
+        let t: Vec<f32> = training.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, t);
+        // Channel ch of pixel (y, x) is byte (y·W + x)·C + ch, scaled to v/255 − 0.5.
+        for (y, x, ch) in [(0, 0, 0), (1, 2, 1), (0, 1, 2)] {
+            let byte = pixels[(y * w + x) * c + ch];
+            assert_eq!(a[(ch * h + y) * w + x], byte as f32 / 255.0 - 0.5);
+        }
+    }
+}
