@@ -12,5 +12,7 @@ cargo clippy --workspace --all-targets -- -D warnings
 # targets in the same command unifies dev-dependency features once, so `cargo test` rebuilds nothing.
 cargo build --workspace --lib --bins --tests
 cargo test --workspace
-# The candle reference path behind the fused kernels stays checked against the PyTorch fixtures.
-REVERIE_KERNELS=0 cargo test -p reverie --test reference_fixtures
+# The candle reference path behind the fused kernels stays checked against the PyTorch fixtures
+# (the tests of reference_fixtures.rs, by name: `-p`/`--test` would resolve other features and
+# rebuild candle).
+REVERIE_KERNELS=0 cargo test --workspace -- matches_torch
