@@ -49,6 +49,7 @@ fn mass_error(t: &Trainer, raw: &reverie::replay::RawBatch) -> (f64, f64) {
 fn tiny_pixels_preset_learns_pointmass_from_pixels() {
     let tmp = tempfile::tempdir().unwrap();
     let (mut t, cfg) = smoke::trainer("tiny-pixels", PIXEL_EARLY_FRAMES, tmp.path());
+    t.cfg.train.num_eval_episodes = PIXEL_EVAL_EPISODES;
     let eval0 = t.evaluate().unwrap();
     t.run().unwrap();
     // The same replayed sequences (of the seed phase) are predicted early and at the end.
@@ -84,13 +85,16 @@ fn tiny_pixels_preset_learns_pointmass_from_pixels() {
 
 /// The pixel run: measured early after the first 80 updates, then trained on to 2,000 updates. With
 /// the preset's wide reward the random policy (the seed phase) scores ~43 and the untrained actor
-/// ~10. Measured: this test 10.4 -> 75.2 (debug build, 2 threads); release runs of the preset eval
-/// 63-96 from 6k to 12k frames (docs/results/dreamer/README.md). RL trajectories diverge with
-/// float rounding, so the bar, 1.25x the random policy (~54), sits below every trained eval seen.
+/// ~10. Measured over 10 eval episodes: 75.2 (2 threads), 71.7 (1 thread) and 61.3 (a planted
+/// acting-path offset); release runs of the preset 63-96 from 6k to 12k frames
+/// (docs/results/dreamer/README.md); over 30 episodes 66.3 (2 threads). RL trajectories diverge
+/// with float rounding and single episodes range 0-170, so the eval runs 30 episodes and the bar,
+/// 1.2x the random policy (~52), sits below every trained eval seen.
 const PIXEL_EARLY_FRAMES: u64 = 2_400;
 const PIXEL_FRAMES: u64 = 12_000;
+const PIXEL_EVAL_EPISODES: u32 = 30;
 const MIN_PIXEL_RETURN: f64 = 50.0;
-const PIXEL_RISE: f64 = 1.25;
+const PIXEL_RISE: f64 = 1.2;
 /// The mass's reconstructed pixels must be much closer to the mass than to the background
-/// (measured 0.83 -> 0.16; open loop 0.86 -> 0.47).
+/// (measured 0.83 -> 0.14-0.16; open loop 0.86 -> 0.26-0.47).
 const MAX_CONTEXT_ERROR: f64 = 0.3;

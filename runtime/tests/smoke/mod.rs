@@ -11,7 +11,8 @@ use reverie::train::Config;
 /// Training episodes averaged for the log line.
 const LAST: usize = 5;
 
-pub fn build_dir() -> PathBuf {
+/// Where cargo put this test binary's workspace build (the plugins are there).
+fn build_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
     let dir = exe.parent().unwrap();
     if dir.ends_with("deps") {
@@ -21,7 +22,7 @@ pub fn build_dir() -> PathBuf {
     }
 }
 
-pub fn mean(v: &[(f64, f64)]) -> f64 {
+fn mean(v: &[(f64, f64)]) -> f64 {
     v.iter().map(|p| p.1).sum::<f64>() / v.len().max(1) as f64
 }
 

@@ -379,5 +379,7 @@ mod tests {
             .unwrap()
             .message
             .contains("no observation"));
+        let e = PointMass::create("reward_width = 0.0").err().unwrap();
+        assert!(e.message.contains("reward_width"), "{}", e.message);
     }
 }
