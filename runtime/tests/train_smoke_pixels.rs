@@ -7,7 +7,7 @@
 mod smoke;
 
 use reverie::train::run::{Trainer, OPEN_LOOP_CONTEXT};
-use reverie_env_pointmass::MASS_RGB;
+use reverie_env_pointmass::{BACKGROUND_RGB, MASS_RGB};
 use reverie_nn::Rng;
 
 /// The model's squared error on the mass's pixels (where the real frame shows the mass colour),
@@ -22,8 +22,9 @@ fn mass_error(t: &Trainer, raw: &reverie::replay::RawBatch) -> (f64, f64) {
         pred.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
     );
     let mass = MASS_RGB.map(|v| v as f32 / 255.0 - 0.5);
-    // The two background stripes average to (44, 48, 56).
-    let bg = [44.0f32, 48.0, 56.0].map(|v| v / 255.0 - 0.5);
+    // The mean of the two background stripes.
+    let [s0, s1] = BACKGROUND_RGB;
+    let bg: [f32; 3] = std::array::from_fn(|ch| (s0[ch] as f32 + s1[ch] as f32) / 510.0 - 0.5);
     let absent: f32 = (0..3).map(|ch| (mass[ch] - bg[ch]).powi(2)).sum();
     let (mut err, mut n) = ([0f64; 2], [0usize; 2]);
     for f in 0..b * len {

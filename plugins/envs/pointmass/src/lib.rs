@@ -18,7 +18,7 @@ const STATE_DIM: usize = 6;
 /// Colours of the frame: the mass, the target and the two background stripes.
 pub const MASS_RGB: [u8; 3] = [250, 200, 40];
 pub const TARGET_RGB: [u8; 3] = [60, 200, 90];
-const BACKGROUND_RGB: [[u8; 3]; 2] = [[40, 44, 52], [48, 52, 60]];
+pub const BACKGROUND_RGB: [[u8; 3]; 2] = [[40, 44, 52], [48, 52, 60]];
 /// Disc radii as fractions of the frame side. The mass covers ~4.5% of the frame: a marker much
 /// smaller than this carries too little reconstruction loss for a small world model to encode it.
 const MASS_RADIUS: f32 = 0.12;
