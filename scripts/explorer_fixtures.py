@@ -1,0 +1,427 @@
+#!/usr/bin/env python3
+"""Fidelity fixtures for the Rust explorer plugins (plugins/explorers/{lbs,p2e,icm,rnd,apt}).
+
+An independent PyTorch implementation of the five explorers, written from the spec
+(shared/reference/seed-code.md §7.1-7.5, quirks Q4-Q6), on tiny shapes. For each explorer it writes
+plugins/explorers/<name>/tests/fixtures/<name>.safetensors with
+
+  w.<param>        initial weights in the plugin's layout (Linear weights stored (in, out))
+  in.<name>        a replayed batch as the host passes it to `train` / `relabel`
+  im.<name>        imagined sequences as the host passes them to `reward` / `reward_vjp`
+  reward0          the reward on `im.*` (or relabel on `in.*`) with the initial weights
+  grad_r, dfeat0   dL/dr and the expected dL/dfeat with the initial weights (LBS, P2E)
+  loss1, loss2     the training losses of two optimiser steps on `in.*`
+  w2.<param>       the weights after those two steps
+  reward2          the reward (relabel) after the two steps
+
+The optimiser is written out here as the Rust `reverie_nn::Adam` runs it (runtime/nn/src/optim.rs):
+global-norm clip (scale clip / (norm + 1e-6) when below 1), then decoupled multiplicative decay
+w <- (1 - wd) w on every parameter, then torch's Adam step (beta 0.9 / 0.999, bias-corrected, eps
+after the sqrt): lr 3e-4, eps 1e-5, clip 100, wd 1e-6 (the world model's optimiser, seed-code §5.7).
+
+Inputs are drawn in float32 and the computation runs in float64, so the fixture is the exact math
+on exactly the inputs the Rust side reads. Run with the bench venv:
+
+  .venv-bench/bin/python scripts/explorer_fixtures.py [lbs p2e icm rnd apt]
+"""
+
+import math
+import os
+import sys
+
+import torch
+from safetensors.torch import save_file
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DT = torch.float64
+
+ADAM = dict(lr=3e-4, eps=1e-5, clip=100.0, wd=1e-6, b1=0.9, b2=0.999)
+
+
+class Draw:
+    """float32 draws from a seeded generator, returned as float64."""
+
+    def __init__(self, seed):
+        self.g = torch.Generator().manual_seed(seed)
+
+    def normal(self, *shape, scale=1.0):
+        return (torch.randn(*shape, generator=self.g, dtype=torch.float32) * scale).to(DT)
+
+    def uniform(self, lo, hi, *shape):
+        u = torch.rand(*shape, generator=self.g, dtype=torch.float32)
+        return (lo + (hi - lo) * u).to(torch.float32).to(DT)
+
+
+def torch_default_linear(draw, fan_in, fan_out):
+    """PyTorch's default Linear init, U(+-1/sqrt(fan_in)) for weight and bias, weight (in, out)."""
+    b = 1.0 / math.sqrt(fan_in)
+    return draw.uniform(-b, b, fan_in, fan_out), draw.uniform(-b, b, fan_out)
+
+
+def orthogonal(draw, rows, cols, gain):
+    """A (rows x cols) matrix with orthonormal rows or columns (the smaller side), times gain."""
+    a = draw.normal(max(rows, cols), min(rows, cols))
+    q, r = torch.linalg.qr(a)
+    q = q * torch.sign(torch.diagonal(r))
+    if rows < cols:
+        q = q.T
+    return (q * gain).to(torch.float32).to(DT)
+
+
+class Adam:
+    def __init__(self, params, **cfg):
+        self.params = params  # dict name -> leaf tensor (requires_grad)
+        self.cfg = dict(ADAM, **cfg)
+        self.m = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.v = {k: torch.zeros_like(v) for k, v in params.items()}
+        self.t = 0
+
+    def step(self, loss):
+        for p in self.params.values():
+            p.grad = None
+        loss.backward()
+        c = self.cfg
+        grads = {k: p.grad.detach().clone() for k, p in self.params.items()}
+        norm = math.sqrt(sum(float((g * g).sum()) for g in grads.values()))
+        scale = min(1.0, c["clip"] / (norm + 1e-6)) if c["clip"] > 0 else 1.0
+        self.t += 1
+        bc1 = 1.0 - c["b1"] ** self.t
+        bc2 = 1.0 - c["b2"] ** self.t
+        with torch.no_grad():
+            for k, p in self.params.items():
+                p.mul_(1.0 - c["wd"])
+                g = grads[k] * scale
+                self.m[k] = c["b1"] * self.m[k] + (1 - c["b1"]) * g
+                self.v[k] = c["b2"] * self.v[k] + (1 - c["b2"]) * g * g
+                denom = (self.v[k] / bc2).sqrt() + c["eps"]
+                p.sub_(c["lr"] / bc1 * self.m[k] / denom)
+        return float(loss.detach())
+
+
+def leaf(params):
+    return {k: v.clone().requires_grad_(True) for k, v in params.items()}
+
+
+def write(name, tensors):
+    out = {k: v.detach().to(torch.float32).contiguous() for k, v in tensors.items()}
+    path = os.path.join(ROOT, "plugins", "explorers", name, "tests", "fixtures", f"{name}.safetensors")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    save_file(out, path)
+    print(f"wrote {os.path.relpath(path, ROOT)} ({len(out)} tensors)")
+
+
+def scalar(x):
+    return torch.tensor([x], dtype=DT)
+
+
+def prefixed(prefix, params):
+    return {prefix + k: v for k, v in params.items()}
+
+
+# ---- LBS (§7.4) ----------------------------------------------------------------------------------
+
+
+def lbs():
+    """MLP(F -> units x layers ELU -> 1); loss -log N(kl; mlp(feat), 1); reward mlp(feat)."""
+    d = Draw(101)
+    S, D, layers, units = 6, 4, 2, 16
+    F = S + D
+    B, T, N, Ti = 3, 4, 2, 5
+    p = {}
+    fan = F
+    for i in range(layers):
+        p[f"l{i}.weight"], p[f"l{i}.bias"] = torch_default_linear(d, fan, units)
+        fan = units
+    p["out.weight"], p["out.bias"] = torch_default_linear(d, fan, 1)
+
+    def net(w, x):
+        h = x
+        for i in range(layers):
+            h = torch.nn.functional.elu(h @ w[f"l{i}.weight"] + w[f"l{i}.bias"])
+        return (h @ w["out.weight"] + w["out.bias"])[..., 0]
+
+    feat = d.normal(B, T, F)
+    kl = d.normal(B, T).abs() * 3.0
+    im_feat = d.normal(N, Ti, F)
+    grad_r = d.normal(N, Ti)
+
+    w = leaf(p)
+    x = im_feat.clone().requires_grad_(True)
+    r0 = net(w, x)
+    (r0 * grad_r).sum().backward()
+    dfeat0 = x.grad.clone()
+
+    w = leaf(p)
+    opt = Adam(w)
+
+    def loss_fn():
+        mu = net(w, feat)
+        return (0.5 * (kl - mu) ** 2 + 0.5 * math.log(2 * math.pi)).mean()
+
+    l1 = opt.step(loss_fn())
+    l2 = opt.step(loss_fn())
+    with torch.no_grad():
+        r2 = net(w, im_feat)
+    write(
+        "lbs",
+        {
+            **prefixed("w.", p),
+            "in.feat": feat,
+            "in.kl": kl,
+            "im.feat": im_feat,
+            "reward0": r0,
+            "grad_r": grad_r,
+            "dfeat0": dfeat0,
+            "loss1": scalar(l1),
+            "loss2": scalar(l2),
+            **prefixed("w2.", w),
+            "reward2": r2,
+        },
+    )
+
+
+# ---- Plan2Explore (§7.3) -------------------------------------------------------------------------
+
+P2E_K = 5
+
+
+def p2e():
+    """5 x [Linear(F+A -> H) ReLU Linear(H -> E)]; train sg(feat_t), a_{t+1} -> sg(embed_{t+1}) with
+    the mean L2 norm; reward r_0 = 0, r_t = mean_E Var_k(f_k(feat_{t-1}, a_t)) (unbiased)."""
+    d = Draw(202)
+    S, D, A, E, H = 4, 3, 2, 5, 6
+    F = S + D
+    B, T, N, Ti = 2, 4, 3, 4
+    p = {}
+    for k in range(P2E_K):
+        p[f"m{k}.fc1.weight"], p[f"m{k}.fc1.bias"] = torch_default_linear(d, F + A, H)
+        p[f"m{k}.fc2.weight"], p[f"m{k}.fc2.bias"] = torch_default_linear(d, H, E)
+
+    def model(w, k, x):
+        h = torch.relu(x @ w[f"m{k}.fc1.weight"] + w[f"m{k}.fc1.bias"])
+        return h @ w[f"m{k}.fc2.weight"] + w[f"m{k}.fc2.bias"]
+
+    def reward(w, feat, action):
+        x = torch.cat([feat[:, :-1], action[:, 1:]], dim=-1)
+        preds = torch.stack([model(w, k, x) for k in range(P2E_K)])  # (K, N, T-1, E)
+        var = preds.var(dim=0, unbiased=True).mean(dim=-1)
+        return torch.cat([torch.zeros_like(var[:, :1]), var], dim=1)
+
+    feat = d.normal(B, T, F)
+    action = d.uniform(-1, 1, B, T, A)
+    embed = d.normal(B, T, E)
+    im_feat = d.normal(N, Ti, F)
+    im_action = d.uniform(-1, 1, N, Ti, A)
+    im_action[:, 0] = 0.0
+    grad_r = d.normal(N, Ti)
+
+    w = leaf(p)
+    x = im_feat.clone().requires_grad_(True)
+    r0 = reward(w, x, im_action)
+    (r0 * grad_r).sum().backward()
+    dfeat0 = x.grad.clone()
+
+    w = leaf(p)
+    opt = Adam(w)
+
+    def loss_fn():
+        x = torch.cat([feat[:, :-1], action[:, 1:]], dim=-1)
+        y = embed[:, 1:]
+        return torch.stack([(y - model(w, k, x)).norm(dim=-1).mean() for k in range(P2E_K)]).mean()
+
+    l1 = opt.step(loss_fn())
+    l2 = opt.step(loss_fn())
+    with torch.no_grad():
+        r2 = reward(w, im_feat, im_action)
+    write(
+        "p2e",
+        {
+            **prefixed("w.", p),
+            "in.feat": feat,
+            "in.action": action,
+            "in.embed": embed,
+            "im.feat": im_feat,
+            "im.action": im_action,
+            "reward0": r0,
+            "grad_r": grad_r,
+            "dfeat0": dfeat0,
+            "loss1": scalar(l1),
+            "loss2": scalar(l2),
+            **prefixed("w2.", w),
+            "reward2": r2,
+        },
+    )
+
+
+# ---- ICM (§7.1) ----------------------------------------------------------------------------------
+
+
+def icm():
+    """Forward net Linear(E+A -> E) ReLU Linear(E -> E), orthogonal init (gain 1), zero biases;
+    loss mean ||e_{t+1} - f(e_t, a_{t+1})||; relabel r_0 = 1 (Q4), r_t = log(1 + ||.||)."""
+    d = Draw(303)
+    E, A = 6, 2
+    B, T = 3, 5
+    p = {
+        "fc1.weight": orthogonal(d, E + A, E, 1.0),
+        "fc1.bias": torch.zeros(E, dtype=DT),
+        "fc2.weight": orthogonal(d, E, E, 1.0),
+        "fc2.bias": torch.zeros(E, dtype=DT),
+    }
+
+    def err(w, embed, action):
+        x = torch.cat([embed[:, :-1], action[:, 1:]], dim=-1)
+        pred = torch.relu(x @ w["fc1.weight"] + w["fc1.bias"]) @ w["fc2.weight"] + w["fc2.bias"]
+        return (embed[:, 1:] - pred).norm(dim=-1)
+
+    def relabel(w, embed, action):
+        r = torch.log1p(err(w, embed, action))
+        return torch.cat([torch.ones_like(r[:, :1]), r], dim=1)
+
+    embed = d.normal(B, T, E)
+    action = d.uniform(-1, 1, B, T, A)
+    with torch.no_grad():
+        r0 = relabel(p, embed, action)
+    w = leaf(p)
+    opt = Adam(w)
+    l1 = opt.step(err(w, embed, action).mean())
+    l2 = opt.step(err(w, embed, action).mean())
+    with torch.no_grad():
+        r2 = relabel(w, embed, action)
+    write(
+        "icm",
+        {
+            **prefixed("w.", p),
+            "in.embed": embed,
+            "in.action": action,
+            "reward0": r0,
+            "loss1": scalar(l1),
+            "loss2": scalar(l2),
+            **prefixed("w2.", w),
+            "reward2": r2,
+        },
+    )
+
+
+# ---- RND (§7.2) ----------------------------------------------------------------------------------
+
+
+class RMS:
+    """Running mean / variance, parallel update with the batch mean and unbiased variance."""
+
+    def __init__(self):
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+
+    def update(self, x):
+        n = x.numel()
+        bm, bv = float(x.mean()), float(x.var(unbiased=True))
+        delta = bm - self.mean
+        tot = self.count + n
+        self.mean = self.mean + delta * n / tot
+        self.var = (self.var * self.count + bv * n + delta * delta * self.count * n / tot) / tot
+        self.count = tot
+
+
+def rnd():
+    """Predictor / target: CNN (depth*2^i channels, kernel k, stride 2, ELU after each, like the WM
+    encoder) -> Linear ReLU Linear ReLU Linear(rep); orthogonal init (conv gain sqrt 2, linear 1),
+    zero biases. Input: batch norm per channel with batch statistics (affine off, eps 1e-5), clamp
+    to [-5, 5]. pred_err = mean_rep (target - pred)^2; loss = mean. Relabel (after train): BN twice
+    (quirk Q5, as the reference), RMS update with the batch, r = pred_err / (sqrt(var) + 1e-8)."""
+    d = Draw(404)
+    C, HW, depth, kernels = 3, 16, 4, [4, 4]
+    units, rep = [12, 12], 6
+    B, T = 2, 3
+
+    def make():
+        w = {}
+        c, side = C, HW
+        for i, k in enumerate(kernels):
+            out = depth * 2**i
+            w[f"conv{i}.weight"] = orthogonal(d, out, c * k * k, math.sqrt(2)).reshape(out, c, k, k)
+            w[f"conv{i}.bias"] = torch.zeros(out, dtype=DT)
+            c, side = out, (side - k) // 2 + 1
+        fan = c * side * side
+        for i, u in enumerate(units + [rep]):
+            w[f"fc{i}.weight"] = orthogonal(d, fan, u, 1.0)
+            w[f"fc{i}.bias"] = torch.zeros(u, dtype=DT)
+            fan = u
+        return w
+
+    def net(w, x):
+        h = x
+        for i in range(len(kernels)):
+            h = torch.nn.functional.elu(torch.nn.functional.conv2d(h, w[f"conv{i}.weight"], w[f"conv{i}.bias"], stride=2))
+        h = h.flatten(1)
+        n = len(units) + 1
+        for i in range(n):
+            h = h @ w[f"fc{i}.weight"] + w[f"fc{i}.bias"]
+            if i < n - 1:
+                h = torch.relu(h)
+        return h
+
+    def norm(x):
+        mean = x.mean(dim=(0, 2, 3), keepdim=True)
+        var = ((x - mean) ** 2).mean(dim=(0, 2, 3), keepdim=True)
+        return ((x - mean) / torch.sqrt(var + 1e-5)).clamp(-5.0, 5.0)
+
+    def pred_err(wp, wt, x):
+        return ((net(wt, x) - net(wp, x)) ** 2).mean(dim=-1)
+
+    pred, target = make(), make()
+    obs = d.uniform(-0.5, 0.5, B, T, C, HW, HW)
+    flat = obs.reshape(B * T, C, HW, HW)
+
+    rms = RMS()
+
+    def relabel(wp):
+        with torch.no_grad():
+            e = pred_err(wp, target, norm(norm(flat)))
+        rms.update(e)
+        return (e / (math.sqrt(rms.var) + 1e-8)).reshape(B, T)
+
+    w = leaf(pred)
+    opt = Adam(w)
+    l1 = opt.step(pred_err(w, target, norm(flat)).mean())
+    l2 = opt.step(pred_err(w, target, norm(flat)).mean())
+    r2 = relabel(w)
+    r3 = relabel(w)  # a second relabel: the running variance has moved
+    write(
+        "rnd",
+        {
+            **prefixed("w.pred.", pred),
+            **prefixed("w.target.", target),
+            "in.obs": obs,
+            "loss1": scalar(l1),
+            "loss2": scalar(l2),
+            **prefixed("w2.pred.", w),
+            "reward2": r2,
+            "reward3": r3,
+            "rms_after": torch.tensor([rms.mean, rms.var, rms.count], dtype=DT),
+        },
+    )
+
+
+# ---- APT (§7.5) ----------------------------------------------------------------------------------
+
+
+def apt():
+    """All N*T imagined deter states as points; the 12 smallest Euclidean distances of each point to
+    all points, itself included (Q6); r = log(1 + mean_12 max(d - 0, 0))."""
+    d = Draw(505)
+    N, T, D, k = 4, 6, 5, 12
+    deter = d.normal(N, T, D)
+    pts = deter.reshape(N * T, D)
+    dist = torch.cdist(pts, pts, compute_mode="donot_use_mm_for_euclid_dist")
+    knn = dist.topk(k, dim=1, largest=False).values
+    r = torch.log1p(torch.clamp(knn - 0.0, min=0.0).mean(dim=1)).reshape(N, T)
+    write("apt", {"im.deter": deter, "knn": knn, "reward0": r})
+
+
+ALL = {"lbs": lbs, "p2e": p2e, "icm": icm, "rnd": rnd, "apt": apt}
+
+if __name__ == "__main__":
+    torch.manual_seed(0)
+    names = sys.argv[1:] or list(ALL)
+    for n in names:
+        ALL[n]()
