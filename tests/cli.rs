@@ -1,6 +1,6 @@
 //! The `reverie` binary as a user runs it.
 
-use reverie_tests::build_dir;
+use reverie_tests::{build_dir, compile_c};
 use std::process::Command;
 
 fn reverie(args: &[&str]) -> (bool, String, String) {
@@ -22,9 +22,61 @@ fn reverie(args: &[&str]) -> (bool, String, String) {
 fn help_lists_the_subcommands() {
     let (ok, out, _) = reverie(&["--help"]);
     assert!(ok);
-    for sub in ["plugins", "env"] {
-        assert!(out.contains(sub), "`{sub}` missing from --help:\n{out}");
+    // Each subcommand is a line of its own in the Commands list ("envs" in the about line
+    // must not stand in for "env").
+    for sub in ["plugins", "env", "train", "pretrain", "plot"] {
+        assert!(
+            out.lines()
+                .any(|l| l.split_whitespace().next() == Some(sub)),
+            "`{sub}` missing from --help:\n{out}"
+        );
     }
+}
+
+#[test]
+fn a_library_without_a_manifest_is_named_and_added_in_one_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = compile_c(
+        "tests/c/env_nan_reward.c",
+        &dir.path().join("libdropped.so"),
+        &[],
+    );
+    let folder = dir.path().to_str().unwrap();
+    let (ok, out, err) = reverie(&["plugins", "list", "--plugin-path", folder]);
+    assert!(ok, "{err}");
+    assert!(!out.contains("org.reverie.test.nan_reward_env"), "{out}");
+    assert!(
+        err.contains("libdropped.so has no manifest")
+            && err.contains(&format!("reverie plugins add {}", lib.display())),
+        "{err}"
+    );
+    let (ok, out, err) = reverie(&["plugins", "add", lib.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(out.contains("libdropped.plugin.toml"), "{out}");
+    let (ok, out, err) = reverie(&["plugins", "list", "--plugin-path", folder]);
+    assert!(
+        ok && !err.contains("libdropped.so has no manifest"),
+        "{err}"
+    );
+    assert!(out.contains("org.reverie.test.nan_reward_env"), "{out}");
+    // Into another folder: the library and its manifest are copied there.
+    let other = tempfile::tempdir().unwrap();
+    let to = other.path().join("plugins");
+    let (ok, _, err) = reverie(&[
+        "plugins",
+        "add",
+        lib.to_str().unwrap(),
+        "--to",
+        to.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(to.join("libdropped.so").exists() && to.join("libdropped.plugin.toml").exists());
+    // A file that is not a plugin gets no manifest.
+    let junk = dir.path().join("libjunk.so");
+    std::fs::write(&junk, b"not a library").unwrap();
+    let (ok, _, err) = reverie(&["plugins", "add", junk.to_str().unwrap()]);
+    assert!(!ok && err.contains("cannot load the library"), "{err}");
+    assert!(!dir.path().join("libjunk.plugin.toml").exists());
 }
 
 #[test]

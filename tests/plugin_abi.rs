@@ -14,6 +14,10 @@ const DIMS: RvExplorerDims = RvExplorerDims {
     embed_dim: 8,
     action_dim: 2,
     seed: 1,
+    obs_channels: 0,
+    obs_height: 0,
+    obs_width: 0,
+    obs_state_dim: 3,
 };
 
 fn descriptor(lib: &Library, id: &str) -> reverie::plugin::Descriptor {

@@ -24,7 +24,7 @@ use std::time::Instant;
 use candle_core::Device;
 use reverie::model::ObsSpace;
 use reverie::replay::{Episode, Replay, ReplaySpec};
-use reverie::train::run::batch_tensors;
+use reverie::train::obs::batch_tensors;
 use reverie_nn::Rng;
 use serde_json::Value;
 

@@ -81,7 +81,12 @@ fn main() {
     };
     // Start states for the actor-critic: the posterior of one world-model pass.
     let mut m = UpdateMetrics::default();
-    let start: State = agent.update_model(&batch, &mut rng, &mut m).unwrap();
+    let start: State = agent
+        .update_model(&batch, &mut rng, &mut m)
+        .unwrap()
+        .observed
+        .flat_states()
+        .unwrap();
     let mut times = Vec::new();
     for i in 0..warm + reps {
         let t0 = Instant::now();
@@ -89,7 +94,9 @@ fn main() {
         if which == "wm" {
             agent.update_model(&batch, &mut rng, &mut m).unwrap();
         } else {
-            agent.update_behavior(&start, &mut rng, &mut m).unwrap();
+            agent
+                .update_behavior(&start, None, &mut rng, &mut m)
+                .unwrap();
         }
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         assert!(m.missing_grads.is_empty());

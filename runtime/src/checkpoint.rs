@@ -1,14 +1,21 @@
 //! Checkpoints: safetensors files with string metadata, written atomically (temp file, fsync,
-//! rename), and validated on load (every name, shape and dtype; the message says which one is
-//! wrong).
+//! rename), and validated on load (the parameter store checks every name, shape and dtype it
+//! expects and says which one is wrong).
 //!
-//! A deployable agent checkpoint holds the parameters under their module names (`encoder.*`,
-//! `rssm.*`, `decoder.*`, `heads.reward.*`, `actor.*`, `critic.*`, `critic_slow.*`) and
-//! metadata: `format_version`, `config` (the resolved config, JSON), `obs_space`, `action_dim`,
-//! `step` and, where known, the env plugin id.
-
+//! A run folder keeps `ckpt/<frames>/` (the two newest) and `ckpt/LATEST`, naming the newest.
+//! Each checkpoint is two files:
+//! * `agent.safetensors`: the parameters under their module names (`encoder.*`, `rssm.*`,
+//!   `decoder.*`, `heads.reward.*`, `actor.*`, `critic.*`, `critic_slow.*`) and metadata
+//!   `format_version`, `config` (the resolved config, JSON), `obs_space`, `action_dim`, `env`,
+//!   `frames` and, for a pre-training run, `explorer` and `explorer_version`: the deployable part;
+//! * `state.safetensors`: optimiser moments, the env's and the explorer's state blobs
+//!   (`env_state`, `explorer_state`, u8) and the counters, RNG streams and replay position
+//!   (metadata `state`, JSON): what exact resume needs besides the parameters.
+//!
+//! A pre-training snapshot (`snapshots/<frames>/`) is a copy of one checkpoint folder.
 use std::collections::HashMap;
-use std::path::Path;
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
@@ -66,6 +73,127 @@ pub fn check_version(l: &Loaded) -> Result<()> {
     Ok(())
 }
 
+/// Metadata of a safetensors file, reading only its header (not the tensors).
+pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .with_context(|| format!("{}: not a safetensors file (too short)", path.display()))?;
+    let n = u64::from_le_bytes(len);
+    if n > 100 << 20 {
+        bail!(
+            "{}: not a safetensors file (header of {n} bytes)",
+            path.display()
+        );
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header)
+        .with_context(|| format!("{}: truncated safetensors header", path.display()))?;
+    let json: serde_json::Value = serde_json::from_slice(&header).with_context(|| {
+        format!(
+            "{}: not a safetensors file (header is not JSON)",
+            path.display()
+        )
+    })?;
+    let md = json.get("__metadata__").cloned().unwrap_or_default();
+    Ok(serde_json::from_value(md).unwrap_or_default())
+}
+
+/// What one checkpoint file holds.
+pub struct Part {
+    pub tensors: Vec<(String, Tensor)>,
+    pub metadata: HashMap<String, String>,
+}
+
+impl Part {
+    /// A part stamped with this format's version.
+    pub fn new(tensors: Vec<(String, Tensor)>) -> Self {
+        let mut metadata = HashMap::new();
+        metadata.insert("format_version".into(), FORMAT_VERSION.to_string());
+        Part { tensors, metadata }
+    }
+}
+
+pub const AGENT_FILE: &str = "agent.safetensors";
+pub const STATE_FILE: &str = "state.safetensors";
+
+/// The checkpoints of a run folder (`ckpt/`).
+pub struct RunCheckpoints {
+    root: PathBuf,
+}
+
+impl RunCheckpoints {
+    pub fn new(run_dir: &Path) -> Self {
+        RunCheckpoints {
+            root: run_dir.join("ckpt"),
+        }
+    }
+
+    /// Whether the run has a checkpoint to resume from.
+    pub fn exists(&self) -> bool {
+        self.root.join("LATEST").exists()
+    }
+
+    /// The newest checkpoint's folder.
+    pub fn latest(&self) -> Result<PathBuf> {
+        let name = std::fs::read_to_string(self.root.join("LATEST")).with_context(|| {
+            format!(
+                "{} has no checkpoint",
+                self.root.parent().unwrap_or(&self.root).display()
+            )
+        })?;
+        Ok(self.root.join(name.trim()))
+    }
+
+    /// The metadata of the newest checkpoint's agent file (a header-only read).
+    pub fn latest_metadata(&self) -> Result<HashMap<String, String>> {
+        let md = read_metadata(&self.latest()?.join(AGENT_FILE))?;
+        let v: u32 = md
+            .get("format_version")
+            .context("checkpoint metadata has no `format_version`")?
+            .parse()
+            .context("format_version is not a number")?;
+        if v > FORMAT_VERSION {
+            bail!(
+                "checkpoint format {v} is newer than this reverie understands ({FORMAT_VERSION})"
+            );
+        }
+        Ok(md)
+    }
+
+    /// Writes the checkpoint for `frames`, then points `LATEST` at it (the commit point) and
+    /// keeps the two newest. Returns its folder.
+    pub fn commit(&self, frames: u64, agent: &Part, state: &Part) -> Result<PathBuf> {
+        let name = format!("{frames:010}");
+        let d = self.root.join(&name);
+        std::fs::create_dir_all(&d)?;
+        save(&d.join(AGENT_FILE), &agent.tensors, agent.metadata.clone())?;
+        save(&d.join(STATE_FILE), &state.tensors, state.metadata.clone())?;
+        atomic_write(&self.root.join("LATEST"), name.as_bytes())?;
+        let mut dirs: Vec<_> = std::fs::read_dir(&self.root)?
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().is_dir())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .collect();
+        dirs.sort();
+        for old in dirs.iter().rev().skip(2) {
+            let _ = std::fs::remove_dir_all(self.root.join(old));
+        }
+        Ok(d)
+    }
+}
+
+/// Copies checkpoint folder `from` to `to` (a snapshot), atomically per file.
+pub fn copy_checkpoint(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to)?;
+    for f in [AGENT_FILE, STATE_FILE] {
+        let bytes = std::fs::read(from.join(f))
+            .with_context(|| format!("reading {}", from.join(f).display()))?;
+        atomic_write(&to.join(f), &bytes)?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -83,6 +211,43 @@ mod tests {
         assert_eq!(l.tensors["x.weight"].to_vec2::<f32>()?, t.to_vec2::<f32>()?);
         let entries: Vec<_> = std::fs::read_dir(dir.path())?.collect();
         assert_eq!(entries.len(), 1, "no temp file left behind");
+        let md = read_metadata(&p)?;
+        assert_eq!(md["format_version"], FORMAT_VERSION.to_string());
+        Ok(())
+    }
+
+    #[test]
+    fn a_header_only_read_refuses_what_is_not_safetensors() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.safetensors");
+        std::fs::write(&p, b"hello").unwrap();
+        let e = read_metadata(&p).unwrap_err();
+        assert!(format!("{e:#}").contains("too short"), "{e:#}");
+        std::fs::write(&p, [255u8; 16]).unwrap();
+        let e = read_metadata(&p).unwrap_err();
+        assert!(format!("{e:#}").contains("not a safetensors file"), "{e:#}");
+    }
+
+    #[test]
+    fn commit_points_latest_at_the_newest_and_keeps_two() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let ck = RunCheckpoints::new(dir.path());
+        assert!(!ck.exists());
+        let t = Tensor::new(&[1f32], &Device::Cpu)?;
+        for frames in [10, 20, 30] {
+            let mut a = Part::new(vec![("w".into(), t.clone())]);
+            a.metadata.insert("frames".into(), frames.to_string());
+            ck.commit(frames, &a, &Part::new(vec![]))?;
+        }
+        assert!(ck.latest()?.ends_with("0000000030"));
+        assert_eq!(ck.latest_metadata()?["frames"], "30");
+        let mut kept: Vec<_> = std::fs::read_dir(dir.path().join("ckpt"))?
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().is_dir())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .collect();
+        kept.sort();
+        assert_eq!(kept, ["0000000020", "0000000030"]);
         Ok(())
     }
 }

@@ -16,7 +16,6 @@ fn reverie() -> PathBuf {
 }
 
 const COMMON: &[&str] = &[
-    "train",
     "--preset",
     "tiny",
     "--env",
@@ -38,6 +37,7 @@ const COMMON: &[&str] = &[
 
 /// 1400 frames (7 episodes of 200), a checkpoint after every episode.
 const SHORT: &[&str] = &[
+    "train",
     "--frames",
     "1400",
     "--set",
@@ -49,6 +49,7 @@ const SHORT: &[&str] = &[
 /// 1600 frames, a checkpoint every 3 episodes, a replay of 3 episodes (300 steps): the checkpoint
 /// at 600 indexes episodes 0-2, and episode 3 (frame 800) evicts episode 0 before the next one.
 const EVICTING: &[&str] = &[
+    "train",
     "--frames",
     "1600",
     "--set",
@@ -59,10 +60,26 @@ const EVICTING: &[&str] = &[
     "replay.capacity=300",
 ];
 
+/// Pre-training with the LBS explorer (networks, optimiser and state of its own), 1400 frames,
+/// a checkpoint after every episode and a snapshot at 800.
+const PRETRAIN: &[&str] = &[
+    "pretrain",
+    "--explorer",
+    "lbs",
+    "--frames",
+    "1400",
+    "--set",
+    "train.checkpoint_every_frames=200",
+    "--set",
+    "explore.snapshots=[800]",
+    "--set",
+    "explore.config=\"layers = 2\\nunits = 32\"",
+];
+
 fn command(dir: &Path, run: &[&str], extra: &[&str]) -> Command {
     let mut c = Command::new(reverie());
-    c.args(COMMON)
-        .args(run)
+    c.args(run)
+        .args(COMMON)
         .arg("--run")
         .arg(dir)
         .args(extra)
@@ -136,6 +153,18 @@ fn assert_same_run(a: &Path, b: &Path) {
     };
     let (wa, wb) = (load(a), load(b));
     assert_eq!(wa.len(), wb.len());
+    let explorer = |d: &Path| {
+        let p = d
+            .join("ckpt")
+            .join(format!("{:010}", latest_frames(d)))
+            .join("state.safetensors");
+        let s = candle_core::safetensors::load(p, &candle_core::Device::Cpu).unwrap();
+        s.get("explorer_state").map(|t| t.to_vec1::<u8>().unwrap())
+    };
+    assert!(
+        explorer(a) == explorer(b),
+        "the explorer's state differs between the killed+resumed and the uninterrupted run"
+    );
     for (name, x) in &wa {
         let y = &wb[name];
         let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
@@ -207,4 +236,19 @@ fn resume_after_an_eviction_between_checkpoints_matches() {
     let files = replay_files(&a);
     assert_eq!(files, replay_files(&b));
     assert!(!files.contains(&"ep_00000000.bin".to_string()), "{files:?}");
+}
+
+#[test]
+fn a_killed_pretraining_run_resumes_exactly_with_its_explorer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    run_to_end(&a, PRETRAIN, &[]);
+    kill_when(&b, PRETRAIN, |d| latest_frames(d) >= 1000);
+    assert!(latest_frames(&b) < 1400, "the run had already finished");
+    run_to_end(&b, PRETRAIN, &["--resume"]);
+    assert_same_run(&a, &b);
+    for d in [&a, &b] {
+        let snaps: Vec<_> = std::fs::read_dir(d.join("snapshots")).unwrap().collect();
+        assert_eq!(snaps.len(), 1, "one snapshot at 800 frames");
+    }
 }

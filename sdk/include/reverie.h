@@ -162,6 +162,17 @@ typedef struct rv_explorer_dims_t {
   uint32_t action_dim;
   // Seed for the plugin's own randomness.
   uint64_t seed;
+  // The observation the world model sees, one step of the `obs` input: pixels
+  // `[obs_channels, obs_height, obs_width]`, or a state vector of `obs_state_dim` (the other
+  // fields 0). Appended to ABI v1: a host whose `struct_size` ends before it gave no shape
+  // (the SDK shim then passes zeros).
+  uint32_t obs_channels;
+  // See `obs_channels`.
+  uint32_t obs_height;
+  // See `obs_channels`.
+  uint32_t obs_width;
+  // See `obs_channels`.
+  uint32_t obs_state_dim;
 } rv_explorer_dims_t;
 
 // A borrowed, dense, row-major tensor view. Ownership: the data belongs to whoever made the view

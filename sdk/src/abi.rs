@@ -250,6 +250,17 @@ pub struct RvExplorerDims {
     pub action_dim: u32,
     /// Seed for the plugin's own randomness.
     pub seed: u64,
+    /// The observation the world model sees, one step of the `obs` input: pixels
+    /// `[obs_channels, obs_height, obs_width]`, or a state vector of `obs_state_dim` (the other
+    /// fields 0). Appended to ABI v1: a host whose `struct_size` ends before it gave no shape
+    /// (the SDK shim then passes zeros).
+    pub obs_channels: u32,
+    /// See `obs_channels`.
+    pub obs_height: u32,
+    /// See `obs_channels`.
+    pub obs_width: u32,
+    /// See `obs_channels`.
+    pub obs_state_dim: u32,
 }
 
 /// The explorer vtable. Required: `create`, `destroy`, `last_error`, `train`. The rest are optional
@@ -550,8 +561,9 @@ mod layout {
         name @ 32, description @ 40, input_count @ 48, inputs @ 56, vtable @ 64);
     assert_layout!(RvPluginEntry, 32, struct_size @ 0, abi_version @ 4, sdk_version @ 8,
         plugin_count @ 16, plugins @ 24);
-    assert_layout!(RvExplorerDims, 32, struct_size @ 0, feat_dim @ 4, deter_dim @ 8, stoch_dim @ 12,
-        embed_dim @ 16, action_dim @ 20, seed @ 24);
+    assert_layout!(RvExplorerDims, 48, struct_size @ 0, feat_dim @ 4, deter_dim @ 8, stoch_dim @ 12,
+        embed_dim @ 16, action_dim @ 20, seed @ 24, obs_channels @ 32, obs_height @ 36,
+        obs_width @ 40, obs_state_dim @ 44);
     assert_layout!(RvExplorerVtable, 96, struct_size @ 0, create @ 8, destroy @ 16, last_error @ 24,
         train @ 32, relabel @ 40, reward @ 48, reward_vjp @ 56, context_dim @ 64, sample_context @ 72,
         save @ 80, load @ 88);

@@ -29,7 +29,12 @@ impl StreamNorm {
     pub fn apply(&mut self, x: &Tensor) -> Result<Tensor> {
         let batch = x.detach().abs()?.mean_all()?.to_scalar::<f32>()? as f64;
         self.mag = self.momentum * self.mag + (1.0 - self.momentum) * batch;
-        x.affine(self.scale / (self.mag + self.eps), 0.0)
+        x.affine(self.factor(), 0.0)
+    }
+
+    /// What [`apply`](Self::apply) multiplies by, with the current magnitude.
+    pub fn factor(&self) -> f64 {
+        self.scale / (self.mag + self.eps)
     }
 }
 

@@ -231,6 +231,46 @@ pub struct AcLosses {
     pub reward_mean: f32,
     pub return_mean: f32,
     pub value_mean: f32,
+    /// Mean reward before normalisation (set by the learner, which normalises).
+    pub reward_raw_mean: f32,
+}
+
+/// w_t = Π_{i<t} d_i = γ^t (no discount head), (H+1, 1).
+fn discount_weights(h: usize, cfg: &BehaviorConfig, dev: &candle_core::Device) -> Result<Tensor> {
+    let w: Vec<f32> = (0..=h)
+        .map(|t| cfg.discount.powi(t as i32) as f32)
+        .collect();
+    Tensor::from_vec(w, (h + 1, 1), dev)
+}
+
+/// The return part of the actor's loss, −mean_t w_t R_{t+1} over t = 0..H−2; `target` (H, N).
+fn actor_return_loss(target: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let h = target.dim(0)?;
+    target
+        .narrow(0, 1, h - 1)?
+        .broadcast_mul(&w.narrow(0, 0, h - 1)?)?
+        .mean_all()?
+        .neg()
+}
+
+/// dL_actor/dreward, (H+1, N): the actor's loss is linear in the rewards through the λ-return,
+/// so this depends only on the discounts. With it, a reward computed outside the graph (an
+/// explorer plugin) reaches the actor as Σ sg(dL/dr · dr/dfeat) · feat (see `train::explore`).
+pub fn reward_grad(reward: &Tensor, slow_value: &Tensor, cfg: &BehaviorConfig) -> Result<Tensor> {
+    let r = candle_core::Var::from_tensor(&reward.detach())?;
+    let h = reward.dim(0)? - 1;
+    let target = lambda_return(
+        r.as_tensor(),
+        &slow_value.detach(),
+        cfg.discount,
+        cfg.discount_lambda,
+    )?;
+    let w = discount_weights(h, cfg, reward.device())?;
+    let grads = actor_return_loss(&target, &w)?.backward()?;
+    match grads.get(r.as_tensor()) {
+        Some(g) => Ok(g.clone()),
+        None => r.as_tensor().zeros_like(),
+    }
 }
 
 /// The actor and critic losses of seed-code §6.5 from an imagined rollout.
@@ -246,22 +286,15 @@ pub fn ac_losses(
     let h = imag.dists.len();
     let dev = reward.device();
     let target = lambda_return(reward, slow_value, cfg.discount, cfg.discount_lambda)?; // (H, N)
-                                                                                        // w_t = Π_{i<t} d_i = γ^t (no discount head).
-    let w: Vec<f32> = (0..=h)
-        .map(|t| cfg.discount.powi(t as i32) as f32)
-        .collect();
-    let w = Tensor::from_vec(w, (h + 1, 1), dev)?;
+    let w = discount_weights(h, cfg, dev)?;
     // Actor (actor_grad = dynamics): objective_t = R_{t+1} + η·H(π_t), t = 0..H−2.
     let ents: Vec<Tensor> = imag.dists[..h - 1]
         .iter()
         .map(|d| d.entropy())
         .collect::<Result<_>>()?;
     let ent = Tensor::stack(&ents, 0)?; // (H−1, N)
-    let objective = (target.narrow(0, 1, h - 1)? + (&ent * cfg.actor_ent)?)?;
-    let actor_loss = objective
-        .broadcast_mul(&w.narrow(0, 0, h - 1)?)?
-        .mean_all()?
-        .neg()?;
+    let ent_loss = (ent.broadcast_mul(&w.narrow(0, 0, h - 1)?)?.mean_all()? * cfg.actor_ent)?;
+    let actor_loss = (actor_return_loss(&target, &w)? - ent_loss)?;
     // Critic: −mean w_t log N(sg R_t; critic(sg feat_t), 1), t = 0..H−1.
     let stack = |part: fn(&State) -> &Tensor| -> Result<Tensor> {
         let v: Vec<Tensor> = imag.states[..h].iter().map(|s| part(s).detach()).collect();
@@ -277,6 +310,7 @@ pub fn ac_losses(
         reward_mean: reward.mean_all()?.to_scalar::<f32>()?,
         return_mean: target.mean_all()?.to_scalar::<f32>()?,
         value_mean: slow_value.mean_all()?.to_scalar::<f32>()?,
+        reward_raw_mean: 0.0,
     };
     Ok((actor_loss, critic_loss, info))
 }

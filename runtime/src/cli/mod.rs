@@ -29,6 +29,8 @@ enum Command {
     Env(env::EnvCommand),
     /// Train Dreamer on an env's task reward (supervised baseline / oracle).
     Train(train::TrainArgs),
+    /// Pre-train a world model and actor without rewards, with an explorer plugin.
+    Pretrain(train::PretrainArgs),
     /// Draw a run's learning curves to PNG.
     Plot(train::PlotArgs),
 }
@@ -49,6 +51,7 @@ pub fn main() -> ExitCode {
         Command::Plugins(c) => plugins::run(&cli, c),
         Command::Env(c) => env::run(&cli, c),
         Command::Train(a) => train::run(&cli, a),
+        Command::Pretrain(a) => train::pretrain(&cli, a),
         Command::Plot(a) => train::plot(a),
     };
     match result {

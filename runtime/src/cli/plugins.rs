@@ -1,5 +1,5 @@
 use super::Cli;
-use crate::plugin::{Descriptor, Env, Explorer, Kind, Library, Planner};
+use crate::plugin::{Descriptor, Env, Explorer, Kind, Library, Manifest, Planner};
 use clap::Subcommand;
 use reverie_sdk::*;
 use std::path::{Path, PathBuf};
@@ -13,6 +13,18 @@ pub(super) enum PluginsCommand {
         /// The plugin library (.so).
         path: PathBuf,
         /// Config TOML for the test instances (default: empty, the plugin's defaults).
+        #[arg(long, default_value = "")]
+        config: String,
+    },
+    /// Validate a library as `check` does, then write its manifest beside it (or copy both into
+    /// a plugin folder), so the search path lists it.
+    Add {
+        /// The plugin library (.so).
+        path: PathBuf,
+        /// Install into this folder (e.g. one on REVERIE_PLUGIN_PATH) instead of beside the library.
+        #[arg(long, value_name = "DIR")]
+        to: Option<PathBuf>,
+        /// Config TOML for the test instances.
         #[arg(long, default_value = "")]
         config: String,
     },
@@ -38,6 +50,14 @@ pub(super) fn run(cli: &Cli, cmd: &PluginsCommand) -> anyhow::Result<()> {
             for problem in registry.skipped() {
                 eprintln!("warning: skipped {problem}");
             }
+            for lib in registry.unlisted() {
+                eprintln!(
+                    "warning: {} has no manifest, so it is not listed; if it is a reverie plugin, \
+                     run `reverie plugins add {}`",
+                    lib.display(),
+                    lib.display()
+                );
+            }
             if registry.listed().is_empty() {
                 let dirs: Vec<String> = registry
                     .search_path()
@@ -52,7 +72,29 @@ pub(super) fn run(cli: &Cli, cmd: &PluginsCommand) -> anyhow::Result<()> {
             Ok(())
         }
         PluginsCommand::Check { path, config } => check(path, config),
+        PluginsCommand::Add { path, to, config } => add(path, to.as_deref(), config),
     }
+}
+
+fn add(path: &Path, to: Option<&Path>, config: &str) -> anyhow::Result<()> {
+    check(path, config)?;
+    let lib = Library::load(path)?;
+    let library = match to {
+        None => path.to_path_buf(),
+        Some(dir) => {
+            std::fs::create_dir_all(dir)?;
+            let name = path
+                .file_name()
+                .ok_or_else(|| anyhow::anyhow!("{} is not a file", path.display()))?;
+            let dest = dir.join(name);
+            std::fs::copy(path, &dest)?;
+            dest
+        }
+    };
+    let manifest = Manifest::path_for_library(&library);
+    crate::replay::atomic_write(&manifest, Manifest::text_for(&lib).as_bytes())?;
+    println!("wrote {}", manifest.display());
+    Ok(())
 }
 
 fn flag_names(flags: u64) -> String {
@@ -85,6 +127,10 @@ pub(crate) const CHECK_DIMS: RvExplorerDims = RvExplorerDims {
     embed_dim: 1536,
     action_dim: 6,
     seed: 0,
+    obs_channels: 3,
+    obs_height: 64,
+    obs_width: 64,
+    obs_state_dim: 0,
 };
 
 fn check_instance(d: &Descriptor, config: &str) -> anyhow::Result<String> {

@@ -1,4 +1,4 @@
-//! `reverie train` and `reverie plot`.
+//! `reverie train`, `reverie pretrain` and `reverie plot`.
 
 use std::path::PathBuf;
 
@@ -6,15 +6,17 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use super::Cli;
+use crate::train::config::ExploreConfig;
 use crate::train::metrics::read_series;
 use crate::train::report::{plot_panels, smooth, Series};
 use crate::train::{Config, RunOptions, Trainer};
 
 #[derive(Args, Debug)]
 pub(super) struct TrainArgs {
-    /// A preset from configs/ (urlb-pixels, cpu, cpu-state, tiny, tiny-pixels).
-    #[arg(long, default_value = "tiny")]
-    preset: String,
+    /// A preset from configs/ (urlb-pixels, cpu, cpu-state, tiny, tiny-pixels); train's default
+    /// is tiny, pretrain's cpu.
+    #[arg(long)]
+    preset: Option<String>,
     /// A config TOML file instead of a preset.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -24,7 +26,8 @@ pub(super) struct TrainArgs {
     /// Observation the model sees: pixels or state.
     #[arg(long)]
     obs: Option<String>,
-    /// Run folder (replay, checkpoints, metrics). Default: runs/<preset>-<env>-s<seed>.
+    /// Run folder (replay, checkpoints, metrics). Default: runs/<preset>-<env>-s<seed>
+    /// (pretrain: runs/pretrain-<explorer>-<env>-s<seed>).
     #[arg(long, value_name = "DIR")]
     run: Option<PathBuf>,
     /// Seed of everything random in the run.
@@ -44,6 +47,50 @@ pub(super) struct TrainArgs {
     #[arg(long)]
     quiet: bool,
 }
+
+#[derive(Args, Debug)]
+pub(super) struct PretrainArgs {
+    /// The explorer: an id (org.reverie.explorer.lbs), a short name (lbs, icm, rnd, p2e, apt,
+    /// random) or the path of a plugin library.
+    #[arg(long)]
+    explorer: String,
+    /// The domain, whose primal task provides the frames (its reward is never read): walker
+    /// (walker_stand), quadruped (quadruped_walk) or pointmass. --env overrides it.
+    #[arg(long)]
+    domain: Option<String>,
+    #[command(flatten)]
+    common: TrainArgs,
+}
+
+/// The reference's pre-training env of each domain (its primal task).
+fn domain_env(domain: &str) -> Result<&'static str> {
+    Ok(match domain {
+        "walker" => "dmc:walker_stand",
+        "quadruped" => "dmc:quadruped_walk",
+        "pointmass" => "pointmass",
+        "jaco" => bail!("the jaco domain is not available yet; use walker, quadruped or pointmass"),
+        _ => bail!("--domain {domain}: expected walker, quadruped or pointmass"),
+    })
+}
+
+/// The reference's behaviour settings per explorer (reward-normaliser momentum, actor entropy
+/// scale; seed-code §1.5); a stranger's explorer gets the common exploration setting (0.95, 0).
+fn explorer_behavior(explorer: &str) -> (f64, f64) {
+    let short = explorer
+        .rsplit(['.', '/'])
+        .next()
+        .unwrap_or(explorer)
+        .trim_start_matches("libreverie_explorer_");
+    match short {
+        "random" => (1.0, 1e-4),
+        "rnd" | "aps" => (1.0, 0.0),
+        "diayn" => (0.95, 0.1),
+        _ => (0.95, 0.0),
+    }
+}
+
+/// The reference's snapshot frames.
+const SNAPSHOTS: [u64; 4] = [100_000, 500_000, 1_000_000, 2_000_000];
 
 /// Applies the flags that change the config (`--set`, `--env`, `--obs`, `--seed`).
 fn apply_flags(cfg: Config, a: &TrainArgs) -> Result<Config> {
@@ -92,22 +139,72 @@ fn config_diff(old: &Config, new: &Config) -> Result<Vec<String>> {
     Ok(diff)
 }
 
-pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
-    let cfg = match &a.config {
+fn base_config(a: &TrainArgs, default_preset: &str) -> Result<Config> {
+    match &a.config {
         Some(p) => Config::from_toml(
             &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-        )?,
-        None => Config::preset(&a.preset)?,
-    };
-    let mut cfg = apply_flags(cfg, a)?;
-    let dir = a.run.clone().unwrap_or_else(|| {
-        PathBuf::from("runs").join(format!(
-            "{}-{}-s{}",
-            a.preset,
-            cfg.env.id.replace([':', '/', '.'], "_"),
-            cfg.train.seed
-        ))
+        ),
+        None => Config::preset(a.preset.as_deref().unwrap_or(default_preset)),
+    }
+}
+
+fn default_dir(prefix: &str, cfg: &Config) -> PathBuf {
+    PathBuf::from("runs").join(format!(
+        "{prefix}-{}-s{}",
+        cfg.env.id.replace([':', '/', '.'], "_"),
+        cfg.train.seed
+    ))
+}
+
+pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
+    let cfg = apply_flags(base_config(a, "tiny")?, a)?;
+    if cfg.explore.is_some() {
+        bail!("the config has an [explore] section: run it with `reverie pretrain`");
+    }
+    let dir = a
+        .run
+        .clone()
+        .unwrap_or_else(|| default_dir(a.preset.as_deref().unwrap_or("tiny"), &cfg));
+    execute(cli, a, cfg, dir, "training")
+}
+
+pub(super) fn pretrain(cli: &Cli, p: &PretrainArgs) -> Result<()> {
+    let a = &p.common;
+    if a.resume {
+        if let Some(dir) = &a.run {
+            let stored = Trainer::checkpoint_config(dir)?;
+            let id = stored.explore.as_ref().map_or("", |e| e.id.as_str());
+            if id != p.explorer {
+                bail!(
+                    "{} was pre-trained with explorer `{id}`; resume it with --explorer {id}",
+                    dir.display()
+                );
+            }
+        }
+    }
+    let mut cfg = base_config(a, "cpu")?;
+    if let Some(d) = &p.domain {
+        cfg.env.id = domain_env(d)?.into();
+    }
+    let explore = cfg.explore.get_or_insert_with(|| ExploreConfig {
+        snapshots: SNAPSHOTS.to_vec(),
+        ..Default::default()
     });
+    explore.id = p.explorer.clone();
+    let (momentum, actor_ent) = explorer_behavior(&p.explorer);
+    cfg.agent.behavior.reward_norm.momentum = momentum;
+    cfg.agent.behavior.actor_ent = actor_ent;
+    let cfg = apply_flags(cfg, a)?;
+    let short = p.explorer.rsplit(['.', '/']).next().unwrap_or("explorer");
+    let dir = a
+        .run
+        .clone()
+        .unwrap_or_else(|| default_dir(&format!("pretrain-{short}"), &cfg));
+    execute(cli, a, cfg, dir, "pre-training")
+}
+
+/// Starts or resumes the run in `dir` and trains it to its frames.
+fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) -> Result<()> {
     if a.resume {
         // The stored config rules a resumed run; a flag that would change it is refused, not dropped.
         let stored = Trainer::checkpoint_config(&dir)?;
@@ -154,17 +251,17 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
         );
     } else {
         eprintln!(
-            "training {} parameters into {}",
+            "{what} {} parameters into {}",
             t.agent.store.num_params(),
             dir.display()
         );
     }
     t.run()?;
     eprintln!(
-        "done: {} episodes, {} updates, last return {:.1}, last eval {}",
+        "done: {} episodes, {} updates, last return {}, last eval {}",
         t.st.episodes,
-        t.agent.updates,
-        t.st.last_return.unwrap_or(f64::NAN),
+        t.agent.model_opt.steps(),
+        t.st.last_return.map_or("-".into(), |v| format!("{v:.1}")),
         t.st.last_eval.map_or("-".into(), |v| format!("{v:.1}"))
     );
     Ok(())
@@ -217,19 +314,36 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
     let m = a.run.join("metrics.jsonl");
     let ep = read_series(&m, "episode", "frame", "return")?;
     let ev = read_series(&m, "eval", "frame", "return")?;
-    let mut panels = vec![(
-        "return".to_string(),
-        vec![
-            Series {
-                label: "eval (actor mean)".into(),
-                points: ev,
-            },
-            Series {
-                label: "train episodes (moving avg 10)".into(),
-                points: smooth(&ep, 10),
-            },
-        ],
-    )];
+    // A pre-training run reads no env reward: its first panel is the explorer's reward.
+    let mut panels = if ep.is_empty() && ev.is_empty() {
+        vec![(
+            "intrinsic reward (imagined)".to_string(),
+            vec![
+                Series {
+                    label: "raw".into(),
+                    points: read_series(&m, "train", "frame", "imag_reward_raw")?,
+                },
+                Series {
+                    label: "normalised".into(),
+                    points: read_series(&m, "train", "frame", "imag_reward")?,
+                },
+            ],
+        )]
+    } else {
+        vec![(
+            "return".to_string(),
+            vec![
+                Series {
+                    label: "eval (actor mean)".into(),
+                    points: ev,
+                },
+                Series {
+                    label: "train episodes (moving avg 10)".into(),
+                    points: smooth(&ep, 10),
+                },
+            ],
+        )]
+    };
     let train = |keys: &[&str]| -> Result<Vec<Series>> {
         keys.iter()
             .map(|k| {
@@ -251,6 +365,12 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
         "actor-critic".into(),
         train(&["imag_return", "critic_loss"])?,
     ));
+    // An explorer's own metrics (names the learner does not write) get a panel of their own.
+    let own: Vec<String> = explorer_metric_names(&m)?;
+    if !own.is_empty() {
+        let keys: Vec<&str> = own.iter().map(String::as_str).collect();
+        panels.push(("explorer".into(), train(&keys)?));
+    }
     let out = a.out.clone().unwrap_or_else(|| a.run.join("curves.png"));
     let title = a
         .run
@@ -259,6 +379,25 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
     plot_panels(&out, &title, &panels)?;
     println!("wrote {}", out.display());
     Ok(())
+}
+
+/// The keys of a run's update records that the learner does not write: the explorer's metrics.
+fn explorer_metric_names(metrics: &std::path::Path) -> Result<Vec<String>> {
+    let learner = serde_json::to_value(crate::train::dreamer::UpdateMetrics::default())?;
+    let text = std::fs::read_to_string(metrics)
+        .with_context(|| format!("reading {}", metrics.display()))?;
+    let first = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v.get("kind").and_then(|k| k.as_str()) == Some("train"));
+    let Some(serde_json::Value::Object(rec)) = first else {
+        return Ok(vec![]);
+    };
+    Ok(rec
+        .keys()
+        .filter(|k| !["kind", "frame", "update"].contains(&k.as_str()) && learner.get(k).is_none())
+        .cloned()
+        .collect())
 }
 
 #[cfg(test)]

@@ -203,6 +203,24 @@ pub struct WmOutputs {
     pub embed: Tensor,
 }
 
+impl WmOutputs {
+    /// The same outputs without their graphs.
+    pub fn detach(&self) -> Result<WmOutputs> {
+        let o = &self.observed;
+        Ok(WmOutputs {
+            observed: Observed {
+                post_logits: o.post_logits.detach(),
+                prior_logits: o.prior_logits.detach(),
+                stoch: o.stoch.detach(),
+                deter: o.deter.detach(),
+            },
+            feat: self.feat.detach(),
+            kl: self.kl.detach(),
+            embed: self.embed.detach(),
+        })
+    }
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct WmMetrics {
     pub loss: f32,

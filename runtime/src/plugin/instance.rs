@@ -823,6 +823,25 @@ impl Env {
 
     /// One agent step with an action in [-1, 1].
     pub fn step(&mut self, action: &[f32], obs: &mut EnvObs) -> Result<EnvStep, PluginError> {
+        self.step_with(action, obs, true)
+    }
+
+    /// One step of reward-free training: the env's reward is neither checked nor returned
+    /// (`reward` is 0), so not even a NaN reward can reach the agent.
+    pub fn step_reward_free(
+        &mut self,
+        action: &[f32],
+        obs: &mut EnvObs,
+    ) -> Result<EnvStep, PluginError> {
+        self.step_with(action, obs, false)
+    }
+
+    fn step_with(
+        &mut self,
+        action: &[f32],
+        obs: &mut EnvObs,
+        with_reward: bool,
+    ) -> Result<EnvStep, PluginError> {
         check_action(action, self.spec.action_dim as usize).map_err(|e| self.h.input(e.message))?;
         let raw = self.raw_obs(obs)?;
         let mut r = RvStepResult::default();
@@ -838,9 +857,12 @@ impl Env {
         };
         self.h.status("step", st)?;
         self.h.finite("step", "state", &obs.state)?;
-        self.h.finite("step", "reward", &[r.reward, r.discount])?;
+        self.h.finite("step", "discount", &[r.discount])?;
+        if with_reward {
+            self.h.finite("step", "reward", &[r.reward])?;
+        }
         Ok(EnvStep {
-            reward: r.reward,
+            reward: if with_reward { r.reward } else { 0.0 },
             discount: r.discount,
             is_last: r.is_last != 0,
             is_terminal: r.is_terminal != 0,

@@ -54,6 +54,21 @@ impl Manifest {
         ))
     }
 
+    /// The manifest text for a loaded library's descriptors (what `reverie plugins add` writes).
+    pub fn text_for(lib: &super::Library) -> String {
+        let mut out = format!(
+            "# Written by `reverie plugins add` from the library's descriptors.\nabi_version = {}\n",
+            reverie_sdk::RV_ABI_VERSION
+        );
+        for d in &lib.plugins {
+            out.push_str(&format!(
+                "\n[[plugins]]\nid = {:?}\nkind = \"{}\"\nversion = {:?}\n",
+                d.id, d.kind, d.version
+            ));
+        }
+        out
+    }
+
     /// The library path for a manifest path (`x/libfoo.plugin.toml` → `x/libfoo.so`).
     pub fn library_for(manifest: &Path) -> Option<PathBuf> {
         let name = manifest.file_name()?.to_str()?;

@@ -53,6 +53,7 @@ pub struct Registry {
     search_path: Vec<PathBuf>,
     listed: Vec<Listed>,
     skipped: Vec<PluginError>,
+    unlisted: Vec<PathBuf>,
     loaded: Mutex<HashMap<PathBuf, Library>>,
 }
 
@@ -64,19 +65,32 @@ impl Registry {
         let mut listed: Vec<Listed> = Vec::new();
         let mut skipped: Vec<PluginError> = Vec::new();
         let mut seen_libraries: Vec<PathBuf> = Vec::new();
+        let mut unlisted: Vec<PathBuf> = Vec::new();
         for dir in &search_path {
             let Ok(read) = std::fs::read_dir(dir) else {
                 continue;
             };
-            let mut manifests: Vec<PathBuf> = read
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.ends_with(MANIFEST_SUFFIX))
-                })
+            let files: Vec<PathBuf> = read.filter_map(|e| e.ok().map(|e| e.path())).collect();
+            let named = |p: &PathBuf, f: &dyn Fn(&str) -> bool| {
+                p.file_name().and_then(|n| n.to_str()).is_some_and(f)
+            };
+            let mut manifests: Vec<PathBuf> = files
+                .iter()
+                .filter(|p| named(p, &|n| n.ends_with(MANIFEST_SUFFIX)))
+                .cloned()
                 .collect();
             manifests.sort();
+            // Libraries without a manifest are not loaded (listing runs no plugin code) but are
+            // named, so a dropped-in plugin is not silently ignored.
+            let ext = format!(".{}", std::env::consts::DLL_EXTENSION);
+            let mut bare: Vec<PathBuf> = files
+                .iter()
+                .filter(|p| named(p, &|n| n.starts_with("lib") && n.ends_with(&ext)))
+                .filter(|p| !Manifest::path_for_library(p).exists())
+                .cloned()
+                .collect();
+            bare.sort();
+            unlisted.extend(bare);
             for mpath in manifests {
                 let library = Manifest::library_for(&mpath).expect("suffix checked");
                 let canonical = library.canonicalize().unwrap_or_else(|_| library.clone());
@@ -120,8 +134,15 @@ impl Registry {
             search_path,
             listed,
             skipped,
+            unlisted,
             loaded: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// Libraries in the search path without a manifest (not loaded; `reverie plugins add` makes
+    /// one).
+    pub fn unlisted(&self) -> &[PathBuf] {
+        &self.unlisted
     }
 
     /// [`discover`](Self::discover) over [`default_search_path`].

@@ -94,6 +94,20 @@ impl Default for EnvConfig {
     }
 }
 
+/// Reward-free pre-training with an explorer plugin. A config with this section is a
+/// pre-training run: the env's reward never reaches the agent, the explorer's does.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExploreConfig {
+    /// The explorer: plugin id, short name (`lbs`) or library path.
+    pub id: String,
+    /// Config TOML handed to the plugin.
+    pub config: String,
+    /// Frames at which a snapshot is kept in `snapshots/<frames>/` (taken at the first episode
+    /// end at or after each; the reference keeps 100k, 500k, 1M and 2M).
+    pub snapshots: Vec<u64>,
+}
+
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -101,6 +115,8 @@ pub struct Config {
     pub train: TrainConfig,
     pub replay: ReplayConfig,
     pub env: EnvConfig,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub explore: Option<ExploreConfig>,
 }
 
 /// The presets shipped in `configs/`.

@@ -8,8 +8,26 @@ use reverie_nn::norm::StreamNorm;
 use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
 use serde::{Deserialize, Serialize};
 
-use crate::behavior::{ac_losses, imagine, AcLosses, Actor, BehaviorConfig, Imagined};
-use crate::model::{Batch, Encoder, ModelConfig, ObsSpace, State, WorldModel};
+use crate::behavior::{ac_losses, imagine, reward_grad, AcLosses, Actor, BehaviorConfig, Imagined};
+use crate::model::{Batch, Encoder, ModelConfig, ObsSpace, State, WmOutputs, WorldModel};
+
+/// An imagined reward from outside the learner's graph (an explorer plugin), in place of the
+/// reward head.
+pub trait ImaginedReward {
+    /// Rewards (H+1, N) of the imagined states, without a graph.
+    fn reward(&mut self, imag: &Imagined) -> anyhow::Result<Tensor>;
+    /// Given dL/dreward (H+1, N): (dL/dstoch_t, dL/ddeter_t) for t = 0..H, or `None` when the
+    /// reward is not differentiable.
+    fn vjp(
+        &mut self,
+        imag: &Imagined,
+        grad: &Tensor,
+    ) -> anyhow::Result<Option<Vec<(Tensor, Tensor)>>>;
+}
+
+fn plugin_err(e: anyhow::Error) -> candle_core::Error {
+    candle_core::Error::Msg(format!("{e:#}"))
+}
 
 /// Model and behaviour configuration (the parts a checkpoint must reproduce exactly).
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -34,12 +52,26 @@ pub struct UpdateMetrics {
     pub actor_ent: f32,
     pub actor_grad_norm: f32,
     pub critic_grad_norm: f32,
+    /// Mean imagined reward after normalisation.
     pub imag_reward: f32,
+    /// Mean imagined reward before normalisation, and the normaliser's magnitude.
+    pub imag_reward_raw: f32,
+    pub reward_norm_mag: f32,
     pub imag_return: f32,
     pub imag_value: f32,
     /// Parameters that got no gradient in this update (must stay empty).
     #[serde(skip)]
     pub missing_grads: Vec<String>,
+}
+
+/// The learner's counters that a checkpoint keeps besides its tensors.
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct LearnerCounters {
+    pub updates: u64,
+    pub model_opt_t: u64,
+    pub actor_opt_t: u64,
+    pub critic_opt_t: u64,
+    pub reward_norm_mag: f64,
 }
 
 /// The carried acting state: the last posterior and the action sent to the env.
@@ -194,18 +226,19 @@ impl Dreamer {
     /// the task reward: reward_fn = reward head mean).
     pub fn update(&mut self, batch: &Batch, noise: &mut dyn Noise) -> Result<UpdateMetrics> {
         let mut m = UpdateMetrics::default();
-        let start = self.update_model(batch, noise, &mut m)?;
-        self.update_behavior(&start, noise, &mut m)?;
+        let out = self.update_model(batch, noise, &mut m)?;
+        self.update_behavior(&out.observed.flat_states()?, None, noise, &mut m)?;
         Ok(m)
     }
 
-    /// The world-model step; returns every posterior state (detached), where imagination starts.
+    /// The world-model step; returns its forward pass's outputs (detached): the posterior
+    /// states, where imagination starts, and what explorers train on.
     pub fn update_model(
         &mut self,
         batch: &Batch,
         noise: &mut dyn Noise,
         m: &mut UpdateMetrics,
-    ) -> Result<State> {
+    ) -> Result<WmOutputs> {
         let (loss, out, wm) = self.wm.loss(batch, noise)?;
         let grads = loss.backward()?;
         let info = self.model_opt.step(&grads)?;
@@ -220,17 +253,19 @@ impl Dreamer {
         m.model_kl = wm.model_kl;
         m.prior_ent = wm.prior_ent;
         m.post_ent = wm.post_ent;
-        Ok(out.observed.flat_states()?.detach())
+        out.detach()
     }
 
     /// The actor-critic step from `start` with the world model frozen, then the slow-critic copy.
+    /// The imagined reward is the reward head's unless `reward` gives it.
     pub fn update_behavior(
         &mut self,
         start: &State,
+        reward: Option<&mut dyn ImaginedReward>,
         noise: &mut dyn Noise,
         m: &mut UpdateMetrics,
     ) -> Result<()> {
-        let (actor_loss, critic_loss, ac, _) = self.ac_losses(start, noise)?;
+        let (actor_loss, critic_loss, ac, _) = self.behavior_losses(start, reward, noise)?;
         let ga = actor_loss.backward()?;
         let ia = self.actor_opt.step(&ga)?;
         self.weights_changed();
@@ -245,6 +280,8 @@ impl Dreamer {
         m.critic_loss = ac.critic_loss;
         m.actor_ent = ac.actor_ent;
         m.imag_reward = ac.reward_mean;
+        m.imag_reward_raw = ac.reward_raw_mean;
+        m.reward_norm_mag = self.reward_norm.mag as f32;
         m.imag_return = ac.return_mean;
         m.imag_value = ac.value_mean;
         let b = &self.cfg.behavior;
@@ -264,14 +301,88 @@ impl Dreamer {
         start: &State,
         noise: &mut dyn Noise,
     ) -> Result<(Tensor, Tensor, AcLosses, Imagined)> {
-        let b = &self.cfg.behavior;
+        self.behavior_losses(start, None, noise)
+    }
+
+    /// [`ac_losses`](Self::ac_losses) with the reward from `source` when given. A differentiable
+    /// source's gradient enters the actor's loss as the surrogate Σ_t sg(dL/dstate_t)·state_t,
+    /// whose gradient is exactly the reward path's share of dL/dθ (its value means nothing).
+    pub fn behavior_losses(
+        &mut self,
+        start: &State,
+        source: Option<&mut dyn ImaginedReward>,
+        noise: &mut dyn Noise,
+    ) -> Result<(Tensor, Tensor, AcLosses, Imagined)> {
+        let b = self.cfg.behavior.clone();
         let imag = imagine(&self.wm_frozen, &self.actor, start, b.imag_horizon, noise)?;
-        let reward = imag.per_step(&self.wm_frozen.reward)?; // (H+1, N): the head's mean
-        let reward = self.reward_norm.apply(&reward)?;
+        let (raw, source) = match source {
+            None => (imag.per_step(&self.wm_frozen.reward)?, None), // (H+1, N): the head's mean
+            Some(s) => (s.reward(&imag).map_err(plugin_err)?, Some(s)),
+        };
+        let reward = self.reward_norm.apply(&raw)?;
         let slow_value = imag.per_step(&self.slow_critic)?;
-        let (actor_loss, critic_loss, ac) =
-            ac_losses(&self.critic, &imag, &reward, &slow_value, b)?;
+        let (mut actor_loss, critic_loss, mut ac) =
+            ac_losses(&self.critic, &imag, &reward, &slow_value, &b)?;
+        ac.reward_raw_mean = raw.mean_all()?.to_scalar::<f32>()?;
+        if let Some(s) = source {
+            let g = (reward_grad(&reward, &slow_value, &b)? * self.reward_norm.factor())?;
+            if let Some(grads) = s.vjp(&imag, &g).map_err(plugin_err)? {
+                // t = 0 is the detached start: no parameter depends on it.
+                for (st, (gs, gd)) in imag.states.iter().zip(grads).skip(1) {
+                    let term = ((&st.stoch * gs)?.sum_all()? + (&st.deter * gd)?.sum_all()?)?;
+                    actor_loss = (actor_loss + term)?;
+                }
+            }
+        }
         Ok((actor_loss, critic_loss, ac, imag))
+    }
+
+    /// The parameters under their module names (a copy).
+    pub fn parameters(&self) -> Result<Vec<(String, Tensor)>> {
+        self.store.to_tensors()
+    }
+
+    /// Loads parameters written by [`parameters`](Self::parameters), checking every name and shape.
+    pub fn load_parameters(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+    ) -> Result<()> {
+        self.store.load_from(tensors, "")?;
+        self.weights_changed();
+        Ok(())
+    }
+
+    /// The optimisers' moments (`opt.<group>.*`) and the counters: what resume needs besides
+    /// the parameters.
+    pub fn training_state(&self) -> Result<(Vec<(String, Tensor)>, LearnerCounters)> {
+        let (m, model_opt_t) = self.model_opt.state_tensors("opt.model.")?;
+        let (a, actor_opt_t) = self.actor_opt.state_tensors("opt.actor.")?;
+        let (c, critic_opt_t) = self.critic_opt.state_tensors("opt.critic.")?;
+        let counters = LearnerCounters {
+            updates: self.updates,
+            model_opt_t,
+            actor_opt_t,
+            critic_opt_t,
+            reward_norm_mag: self.reward_norm.mag,
+        };
+        Ok((m.into_iter().chain(a).chain(c).collect(), counters))
+    }
+
+    /// Restores what [`training_state`](Self::training_state) wrote.
+    pub fn load_training_state(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        c: &LearnerCounters,
+    ) -> Result<()> {
+        self.model_opt
+            .load_state(tensors, "opt.model.", c.model_opt_t)?;
+        self.actor_opt
+            .load_state(tensors, "opt.actor.", c.actor_opt_t)?;
+        self.critic_opt
+            .load_state(tensors, "opt.critic.", c.critic_opt_t)?;
+        self.updates = c.updates;
+        self.reward_norm.mag = c.reward_norm_mag;
+        Ok(())
     }
 
     /// Tells the host acting engine to copy the weights again before its next step (called

@@ -3,9 +3,11 @@
 
 pub mod config;
 pub mod dreamer;
+pub mod explore;
 pub mod metrics;
+pub mod obs;
 pub mod report;
 pub mod run;
 
 pub use config::Config;
-pub use run::{RunOptions, Trainer};
+pub use run::{Phase, RunOptions, Trainer};

@@ -1,6 +1,9 @@
-//! The supervised Dreamer training loop (seed-code §4.1 with the task reward; also the paper's
-//! oracle): seed frames of uniform actions, one update every `train_every_frames`, evaluation
-//! over `num_eval_episodes` with the actor mean, checkpoints with exact resume.
+//! The training loop, one for every phase (seed-code §4.1): seed frames of uniform actions, one
+//! update every `train_every_frames`, checkpoints with exact resume. The phase is data
+//! ([`Phase`]): **supervised** training learns the env's reward and evaluates the actor mean
+//! every `eval_every_frames`; **pre-training** (a config with `[explore]`) never reads the env's
+//! reward, takes its rewards from an explorer plugin (`train::explore`), keeps snapshots at the
+//! configured frames and does not evaluate (as the reference, whose pre-training eval is a no-op).
 //!
 //! Decisions against the reference, each deliberate:
 //! * Q3 (seed actions U(−A, A)): not reproduced. The env ABI rejects actions outside [−1, 1], so
@@ -25,24 +28,32 @@ use reverie_nn::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::config::{Config, ObsKind};
-use super::dreamer::{ActState, Dreamer, UpdateMetrics};
+use super::dreamer::{ActState, Dreamer, ImaginedReward, LearnerCounters, UpdateMetrics};
+use super::explore::{self, ExplorerHost};
 use super::metrics::Metrics;
+use super::obs::{batch_tensors, obs_tensor};
 use super::report;
-use crate::checkpoint;
-use crate::model::{Batch, ObsSpace};
+use crate::checkpoint::{self, Part, RunCheckpoints};
+use crate::model::ObsSpace;
 use crate::plugin::{Env, EnvObs, Registry};
-use crate::replay::{atomic_write, Episode, RawBatch, Replay, ReplaySpec};
+use crate::replay::{Episode, RawBatch, Replay, ReplaySpec};
+
+/// What a run is for: where rewards come from, what learns and what acts.
+pub enum Phase {
+    /// The env's reward trains the reward head; the actor-critic learns from the head.
+    Supervised,
+    /// Reward-free: the explorer's reward (relabelled replay or imagined states); with
+    /// `RV_CAP_RANDOM_ACTIONS` uniform actions and only the world model learns.
+    Pretrain(Box<ExplorerHost>),
+}
 
 /// Counters and RNG states: everything besides tensors that resume needs.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct TrainState {
     pub step: u64,
     pub episodes: u64,
-    pub updates: u64,
-    pub model_opt_t: u64,
-    pub actor_opt_t: u64,
-    pub critic_opt_t: u64,
-    pub reward_norm_mag: f64,
+    #[serde(flatten)]
+    pub learner: LearnerCounters,
     pub rng: [u64; 4],
     pub rng_replay: [u64; 4],
     pub replay_next_id: u64,
@@ -53,6 +64,9 @@ pub struct TrainState {
     pub next_eval_frame: u64,
     pub next_ckpt_frame: u64,
     pub next_report_frame: u64,
+    /// The next entry of `explore.snapshots` to take (absent in older checkpoints).
+    #[serde(default)]
+    pub next_snapshot: usize,
     pub evals: u64,
     pub elapsed_secs: f64,
     pub last_return: Option<f64>,
@@ -64,69 +78,11 @@ pub struct RunOptions {
     pub progress: bool,
 }
 
-/// Converts an env observation to the model's input (1, ...): pixels HWC u8 → CHW in
-/// [−0.5, 0.5] (seed-code §5.1), or the state vector.
-pub fn obs_tensor(obs: &EnvObs, space: &ObsSpace, dev: &Device) -> Result<Tensor> {
-    Ok(match space {
-        ObsSpace::Pixels {
-            height,
-            width,
-            channels,
-        } => {
-            let v = hwc_to_chw(&obs.pixels, *height, *width, *channels);
-            Tensor::from_vec(v, (1, *channels, *height, *width), dev)?
-        }
-        ObsSpace::State { dim } => Tensor::from_vec(obs.state.clone(), (1, *dim), dev)?,
-    })
-}
-
-fn hwc_to_chw(px: &[u8], h: usize, w: usize, c: usize) -> Vec<f32> {
-    let mut out = vec![0f32; px.len()];
-    for y in 0..h {
-        for x in 0..w {
-            for ch in 0..c {
-                out[(ch * h + y) * w + x] = px[(y * w + x) * c + ch] as f32 / 255.0 - 0.5;
-            }
-        }
-    }
-    out
-}
-
-/// A sampled host batch as model tensors.
-pub fn batch_tensors(
-    raw: &RawBatch,
-    space: &ObsSpace,
-    action_dim: usize,
-    dev: &Device,
-) -> Result<Batch> {
-    let (b, t) = (raw.batch, raw.length);
-    let obs = match space {
-        ObsSpace::Pixels {
-            height,
-            width,
-            channels,
-        } => {
-            let frame = height * width * channels;
-            let mut v = Vec::with_capacity(raw.pixels.len());
-            for f in raw.pixels.chunks_exact(frame) {
-                v.extend(hwc_to_chw(f, *height, *width, *channels));
-            }
-            Tensor::from_vec(v, (b, t, *channels, *height, *width), dev)?
-        }
-        ObsSpace::State { dim } => Tensor::from_vec(raw.state.clone(), (b, t, *dim), dev)?,
-    };
-    Ok(Batch {
-        obs,
-        action: Tensor::from_vec(raw.action.clone(), (b, t, action_dim), dev)?,
-        reward: Tensor::from_vec(raw.reward.clone(), (b, t), dev)?,
-        is_first: Tensor::from_vec(raw.is_first.clone(), (b, t), dev)?,
-    })
-}
-
 pub struct Trainer {
     pub cfg: Config,
     pub dir: PathBuf,
     pub agent: Dreamer,
+    pub phase: Phase,
     pub replay: Replay,
     pub registry: Registry,
     env_id: String,
@@ -141,6 +97,8 @@ pub struct Trainer {
     rng_replay: Rng,
     dev: Device,
     progress: bool,
+    /// The last update's mean imagined reward before normalisation (the progress line's).
+    last_intrinsic: Option<f64>,
 }
 
 fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
@@ -169,8 +127,8 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
 
 /// Observed steps before the open-loop prediction starts (Dreamer's report uses 5).
 pub const OPEN_LOOP_CONTEXT: usize = 5;
-const CKPT: &str = "ckpt";
 const REPLAY: &str = "replay";
+const SNAPSHOTS: &str = "snapshots";
 
 impl Trainer {
     /// A new run in `opts.dir` (which must not hold a run yet), or a resumed one.
@@ -188,6 +146,16 @@ impl Trainer {
         let mut rng = Rng::new(cfg.train.seed);
         let agent = Dreamer::new(&cfg.agent, &space, action_dim, &mut rng, &dev)?;
         let rng_replay = rng.fork();
+        let phase = match &cfg.explore {
+            None => Phase::Supervised,
+            Some(e) => {
+                let desc = explore::resolve(&registry, &e.id)?;
+                let seed = cfg.train.seed ^ 0xE8_9105E5;
+                let host = ExplorerHost::new(desc, &e.config, &agent.wm, seed)
+                    .with_context(|| format!("creating explorer {}", e.id))?;
+                Phase::Pretrain(Box::new(host))
+            }
+        };
         let pixels = match space {
             ObsSpace::Pixels {
                 height,
@@ -215,11 +183,7 @@ impl Trainer {
         let st = TrainState {
             step: 0,
             episodes: 0,
-            updates: 0,
-            model_opt_t: 0,
-            actor_opt_t: 0,
-            critic_opt_t: 0,
-            reward_norm_mag: 1.0,
+            learner: LearnerCounters::default(),
             rng: [0; 4],
             rng_replay: [0; 4],
             replay_next_id: 0,
@@ -228,6 +192,7 @@ impl Trainer {
             next_eval_frame: 0,
             next_ckpt_frame: cfg.train.checkpoint_every_frames,
             next_report_frame: cfg.train.report_every_frames,
+            next_snapshot: 0,
             evals: 0,
             elapsed_secs: 0.0,
             last_return: None,
@@ -237,6 +202,7 @@ impl Trainer {
             cfg,
             dir,
             agent,
+            phase,
             replay,
             registry,
             env_id,
@@ -251,115 +217,98 @@ impl Trainer {
             rng_replay,
             dev,
             progress: opts.progress,
+            last_intrinsic: None,
         })
     }
 
     /// Whether `dir` holds a checkpoint to resume from.
     pub fn has_checkpoint(dir: &Path) -> bool {
-        dir.join(CKPT).join("LATEST").exists()
+        RunCheckpoints::new(dir).exists()
     }
 
-    /// The config stored in a run's latest checkpoint.
+    /// The config stored in a run's latest checkpoint (a header-only read).
     pub fn checkpoint_config(dir: &Path) -> Result<Config> {
-        let latest = Self::latest_dir(dir)?;
-        let l = checkpoint::load(&latest.join("agent.safetensors"))?;
-        checkpoint::check_version(&l)?;
-        Ok(serde_json::from_str(l.meta("config")?)?)
-    }
-
-    fn latest_dir(dir: &Path) -> Result<PathBuf> {
-        let name = std::fs::read_to_string(dir.join(CKPT).join("LATEST"))
-            .with_context(|| format!("{} has no checkpoint", dir.display()))?;
-        Ok(dir.join(CKPT).join(name.trim()))
+        let md = RunCheckpoints::new(dir).latest_metadata()?;
+        let cfg = md
+            .get("config")
+            .context("checkpoint metadata has no `config`")?;
+        Ok(serde_json::from_str(cfg)?)
     }
 
     fn frames(&self) -> u64 {
         self.st.step * self.action_repeat
     }
 
-    /// Writes the checkpoint for the current (episode-boundary) state.
+    /// Writes the checkpoint for the current (episode-boundary) state, and the snapshot when
+    /// this is the first episode end at or after the next `explore.snapshots` entry.
     pub fn save_checkpoint(&mut self) -> Result<()> {
-        let name = format!("{:010}", self.frames());
-        let ck = self.dir.join(CKPT);
-        let d = ck.join(&name);
-        std::fs::create_dir_all(&d)?;
-        let mut md = std::collections::HashMap::new();
-        md.insert(
-            "format_version".into(),
-            checkpoint::FORMAT_VERSION.to_string(),
-        );
+        let mut agent = Part::new(self.agent.parameters()?);
+        let md = &mut agent.metadata;
         md.insert("config".into(), serde_json::to_string(&self.cfg)?);
         md.insert("obs_space".into(), serde_json::to_string(&self.space)?);
         md.insert("action_dim".into(), self.action_dim.to_string());
         md.insert("env".into(), self.env_id.clone());
         md.insert("frames".into(), self.frames().to_string());
-        checkpoint::save(
-            &d.join("agent.safetensors"),
-            &self.agent.store.to_tensors()?,
-            md,
-        )?;
-        let mut tensors = Vec::new();
-        let a = &self.agent;
-        let (m, mt) = a.model_opt.state_tensors("opt.model.")?;
-        let (ac, at) = a.actor_opt.state_tensors("opt.actor.")?;
-        let (cr, ct) = a.critic_opt.state_tensors("opt.critic.")?;
-        tensors.extend(m);
-        tensors.extend(ac);
-        tensors.extend(cr);
-        self.st.model_opt_t = mt;
-        self.st.actor_opt_t = at;
-        self.st.critic_opt_t = ct;
-        self.st.updates = a.updates;
-        self.st.reward_norm_mag = a.reward_norm.mag;
+        let (mut tensors, counters) = self.agent.training_state()?;
+        if let Ok(blob) = self.env.save() {
+            let n = blob.len();
+            tensors.push(("env_state".into(), Tensor::from_vec(blob, n, &self.dev)?));
+        }
+        if let Phase::Pretrain(x) = &self.phase {
+            let d = x.descriptor();
+            md.insert("explorer".into(), d.id.clone());
+            md.insert("explorer_version".into(), d.version.clone());
+            if let Some(blob) = x.save()? {
+                let n = blob.len();
+                tensors.push((
+                    "explorer_state".into(),
+                    Tensor::from_vec(blob, n, &self.dev)?,
+                ));
+            }
+        }
+        self.st.learner = counters;
         self.st.rng = self.rng.state();
         self.st.rng_replay = self.rng_replay.state();
         self.st.replay_next_id = self.replay.next_id();
         self.st.replay_first_id = Some(self.replay.first_id());
         self.st.metrics_sizes = self.metrics.sizes()?;
-        if let Ok(blob) = self.env.save() {
-            let n = blob.len();
-            tensors.push(("env_state".into(), Tensor::from_vec(blob, n, &self.dev)?));
+        let snapshots = self
+            .cfg
+            .explore
+            .as_ref()
+            .map_or(&[][..], |e| &e.snapshots[..]);
+        let snapshot = snapshots
+            .get(self.st.next_snapshot)
+            .is_some_and(|&f| self.frames() >= f);
+        if snapshot {
+            self.st.next_snapshot += 1;
         }
-        let mut md = std::collections::HashMap::new();
-        md.insert(
-            "format_version".into(),
-            checkpoint::FORMAT_VERSION.to_string(),
-        );
-        md.insert("state".into(), serde_json::to_string(&self.st)?);
-        checkpoint::save(&d.join("state.safetensors"), &tensors, md)?;
-        atomic_write(&ck.join("LATEST"), name.as_bytes())?;
-        // Keep the two newest checkpoints.
-        let mut dirs: Vec<_> = std::fs::read_dir(&ck)?
-            .filter_map(|e| e.ok())
-            .filter(|e| e.path().is_dir())
-            .map(|e| e.file_name().to_string_lossy().to_string())
-            .collect();
-        dirs.sort();
-        for old in dirs.iter().rev().skip(2) {
-            let _ = std::fs::remove_dir_all(ck.join(old));
+        let mut state = Part::new(tensors);
+        state
+            .metadata
+            .insert("state".into(), serde_json::to_string(&self.st)?);
+        let ckpt = RunCheckpoints::new(&self.dir).commit(self.frames(), &agent, &state)?;
+        if snapshot {
+            let to = self
+                .dir
+                .join(SNAPSHOTS)
+                .join(format!("{:010}", self.frames()));
+            checkpoint::copy_checkpoint(&ckpt, &to)?;
         }
         // LATEST is durable: evicted episodes only the previous checkpoint indexed can go.
         self.replay.checkpointed()
     }
 
-    /// Restores weights, optimisers, counters, RNGs, replay position, logs and the env state.
+    /// Restores weights, optimisers, counters, RNGs, replay position, logs, the env's and the
+    /// explorer's state.
     pub fn resume(&mut self) -> Result<()> {
-        let d = Self::latest_dir(&self.dir)?;
-        let a = checkpoint::load(&d.join("agent.safetensors"))?;
+        let d = RunCheckpoints::new(&self.dir).latest()?;
+        let a = checkpoint::load(&d.join(checkpoint::AGENT_FILE))?;
         checkpoint::check_version(&a)?;
-        self.agent.store.load_from(&a.tensors, "")?;
-        self.agent.weights_changed();
-        let s = checkpoint::load(&d.join("state.safetensors"))?;
+        self.agent.load_parameters(&a.tensors)?;
+        let s = checkpoint::load(&d.join(checkpoint::STATE_FILE))?;
         let st: TrainState = serde_json::from_str(s.meta("state")?)?;
-        let ag = &mut self.agent;
-        ag.model_opt
-            .load_state(&s.tensors, "opt.model.", st.model_opt_t)?;
-        ag.actor_opt
-            .load_state(&s.tensors, "opt.actor.", st.actor_opt_t)?;
-        ag.critic_opt
-            .load_state(&s.tensors, "opt.critic.", st.critic_opt_t)?;
-        ag.updates = st.updates;
-        ag.reward_norm.mag = st.reward_norm_mag;
+        self.agent.load_training_state(&s.tensors, &st.learner)?;
         self.rng = Rng::from_state(st.rng);
         self.rng_replay = Rng::from_state(st.rng_replay);
         // The checkpoint's replay index; episodes stored after it belong to the lost part of the run.
@@ -374,6 +323,21 @@ impl Trainer {
         self.metrics.truncate(&st.metrics_sizes)?;
         if let Some(blob) = s.tensors.get("env_state") {
             self.env.load(&blob.to_vec1::<u8>()?)?;
+        }
+        if let Phase::Pretrain(x) = &mut self.phase {
+            let d = x.descriptor();
+            let (id, version) = (a.meta("explorer")?, a.meta("explorer_version")?);
+            if id != d.id || version != d.version {
+                bail!(
+                    "the checkpoint was written with explorer {id} {version}, but {} {} is \
+                     loaded; resume with the plugin version that wrote it",
+                    d.id,
+                    d.version
+                );
+            }
+            if let Some(blob) = s.tensors.get("explorer_state") {
+                x.load(&blob.to_vec1::<u8>()?)?;
+            }
         }
         self.st = st;
         Ok(())
@@ -410,11 +374,11 @@ impl Trainer {
         Ok(total / n as f64)
     }
 
-    fn write_update_metrics(&self, m: &UpdateMetrics) -> Result<()> {
+    fn write_update_metrics(&self, m: &UpdateMetrics, extra: Vec<(String, f64)>) -> Result<()> {
         let v = serde_json::to_value(m)?;
         let mut f = BTreeMap::new();
         f.insert("frame".to_string(), self.frames() as f64);
-        f.insert("update".to_string(), self.agent.updates as f64);
+        f.insert("update".to_string(), self.agent.model_opt.steps() as f64);
         if let Some(o) = v.as_object() {
             for (k, x) in o {
                 if let Some(x) = x.as_f64() {
@@ -422,7 +386,68 @@ impl Trainer {
                 }
             }
         }
+        f.extend(extra);
         self.metrics.write("train", &f)
+    }
+
+    /// One update on a replayed batch, as the phase says: supervised, the reward head learns the
+    /// env's reward; a relabelling explorer rewrites the batch's rewards first; any other
+    /// explorer trains on the world-model step's outputs and scores the imagined states; the
+    /// random explorer's runs train the world model only. Returns the explorer's metrics.
+    fn update(&mut self, m: &mut UpdateMetrics) -> Result<Vec<(String, f64)>> {
+        let tc = &self.cfg.train;
+        let raw = self
+            .replay
+            .sample(&mut self.rng_replay, tc.batch_size, tc.batch_length)?;
+        let mut batch = batch_tensors(&raw, &self.space, self.action_dim, &self.dev)?;
+        let mut extra = Vec::new();
+        let mut explorer = match &mut self.phase {
+            Phase::Supervised => None,
+            Phase::Pretrain(x) => Some(x.as_mut()),
+        };
+        let relabels = explorer.as_ref().is_some_and(|x| x.relabels());
+        if let (Some(x), true) = (explorer.as_mut(), relabels) {
+            extra = x.relabel(&mut batch, &self.agent.wm_frozen)?;
+        }
+        let out = self.agent.update_model(&batch, &mut self.rng, m)?;
+        if let (Some(x), false) = (explorer.as_mut(), relabels) {
+            extra = x.train(&batch, &out)?;
+        }
+        let start = out.observed.flat_states()?;
+        drop(out);
+        match explorer {
+            Some(x) if x.random_actions() => {}
+            Some(x) if x.rewards_imagination() => {
+                let source: &mut dyn ImaginedReward = x;
+                self.agent
+                    .update_behavior(&start, Some(source), &mut self.rng, m)?;
+            }
+            _ => self.agent.update_behavior(&start, None, &mut self.rng, m)?,
+        }
+        if !m.missing_grads.is_empty() {
+            bail!("parameters without gradient: {:?}", m.missing_grads);
+        }
+        Ok(extra)
+    }
+
+    /// Whether the env's reward may be read at all (not in reward-free pre-training).
+    fn reward_free(&self) -> bool {
+        matches!(self.phase, Phase::Pretrain(_))
+    }
+
+    /// Uniform actions after the seed frames too (the random explorer).
+    fn acts_randomly(&self) -> bool {
+        matches!(&self.phase, Phase::Pretrain(x) if x.random_actions())
+    }
+
+    fn write_eval(&mut self) -> Result<()> {
+        let r = self.evaluate()?;
+        self.st.last_eval = Some(r);
+        let mut f = BTreeMap::new();
+        f.insert("frame".into(), self.frames() as f64);
+        f.insert("return".into(), r);
+        f.insert("episodes".into(), self.cfg.train.num_eval_episodes as f64);
+        self.metrics.write("eval", &f)
     }
 
     fn progress_line(&self, fps: f64, last: &mut Instant, force: bool) {
@@ -443,12 +468,22 @@ impl Trainer {
             0.0
         };
         let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.1}"));
+        let rewards = if self.reward_free() {
+            let r = self
+                .last_intrinsic
+                .map_or("-".to_string(), |v| format!("{v:.3}"));
+            format!("intrinsic reward {r}")
+        } else {
+            format!(
+                "return {} | eval {}",
+                fmt(self.st.last_return),
+                fmt(self.st.last_eval)
+            )
+        };
         let line = format!(
-            "frames {f}/{total} ({:.0}%) | {fps:.0} fps | return {} | eval {} | updates {} | eta {:02}:{:02}:{:02}",
+            "frames {f}/{total} ({:.0}%) | {fps:.0} fps | {rewards} | updates {} | eta {:02}:{:02}:{:02}",
             100.0 * f as f64 / total.max(1) as f64,
-            fmt(self.st.last_return),
-            fmt(self.st.last_eval),
-            self.agent.updates,
+            self.agent.model_opt.steps(),
             (eta as u64) / 3600,
             (eta as u64 / 60) % 60,
             eta as u64 % 60
@@ -509,6 +544,7 @@ impl Trainer {
             let s: &[f32] = if use_state { &obs.state } else { &[] };
             ep.push(px, s, a, r, d);
         };
+        let evaluates = tc.eval_every_frames > 0 && !self.reward_free();
         loop {
             // Episode start.
             self.env.reset(&mut obs)?;
@@ -519,17 +555,11 @@ impl Trainer {
             let mut ret = 0.0f64;
             loop {
                 let frames = self.frames();
-                if tc.eval_every_frames > 0 && frames >= self.st.next_eval_frame {
-                    let r = self.evaluate()?;
-                    self.st.last_eval = Some(r);
-                    let mut f = BTreeMap::new();
-                    f.insert("frame".into(), frames as f64);
-                    f.insert("return".into(), r);
-                    f.insert("episodes".into(), tc.num_eval_episodes as f64);
-                    self.metrics.write("eval", &f)?;
+                if evaluates && frames >= self.st.next_eval_frame {
+                    self.write_eval()?;
                     self.st.next_eval_frame += tc.eval_every_frames;
                 }
-                let action = if frames < tc.num_seed_frames {
+                let action = if frames < tc.num_seed_frames || self.acts_randomly() {
                     self.rng.uniform_vec(self.action_dim, -1.0, 1.0)
                 } else {
                     let o = obs_tensor(&obs, &self.space, &self.dev)?;
@@ -540,23 +570,26 @@ impl Trainer {
                     && self.st.step.is_multiple_of(train_every)
                     && self.replay.can_sample(tc.batch_length)
                 {
-                    let raw =
-                        self.replay
-                            .sample(&mut self.rng_replay, tc.batch_size, tc.batch_length)?;
-                    let batch = batch_tensors(&raw, &self.space, self.action_dim, &self.dev)?;
-                    let m = self.agent.update(&batch, &mut self.rng)?;
-                    if !m.missing_grads.is_empty() {
-                        bail!("parameters without gradient: {:?}", m.missing_grads);
+                    let mut m = UpdateMetrics::default();
+                    let extra = self.update(&mut m)?;
+                    if !self.acts_randomly() {
+                        self.last_intrinsic = Some(m.imag_reward_raw as f64);
                     }
+                    // Counted by world-model steps: random-explorer runs train nothing else.
                     if self
                         .agent
-                        .updates
+                        .model_opt
+                        .steps()
                         .is_multiple_of(tc.log_every_updates.max(1))
                     {
-                        self.write_update_metrics(&m)?;
+                        self.write_update_metrics(&m, extra)?;
                     }
                 }
-                let s = self.env.step(&action, &mut obs)?;
+                let s = if self.reward_free() {
+                    self.env.step_reward_free(&action, &mut obs)?
+                } else {
+                    self.env.step(&action, &mut obs)?
+                };
                 ret += s.reward as f64;
                 push(&mut ep, &obs, &action, s.reward, s.discount);
                 self.st.step += 1;
@@ -572,12 +605,14 @@ impl Trainer {
             }
             self.replay.add_episode(&ep)?;
             self.st.episodes += 1;
-            self.st.last_return = Some(ret);
             self.st.elapsed_secs = elapsed0 + started.elapsed().as_secs_f64();
             let mut f = BTreeMap::new();
             f.insert("frame".into(), self.frames() as f64);
             f.insert("episode".into(), self.st.episodes as f64);
-            f.insert("return".into(), ret);
+            if !self.reward_free() {
+                self.st.last_return = Some(ret);
+                f.insert("return".into(), ret);
+            }
             f.insert("length".into(), (ep.len() - 1) as f64);
             f.insert("wall_s".into(), self.st.elapsed_secs);
             self.metrics.write("episode", &f)?;
@@ -587,7 +622,13 @@ impl Trainer {
                 self.report()?;
                 self.st.next_report_frame += tc.report_every_frames;
             }
-            if done || (tc.checkpoint_every_frames > 0 && frames >= self.st.next_ckpt_frame) {
+            let snapshot_due = self.cfg.explore.as_ref().is_some_and(|e| {
+                e.snapshots
+                    .get(self.st.next_snapshot)
+                    .is_some_and(|&s| frames >= s)
+            });
+            let ckpt_due = tc.checkpoint_every_frames > 0 && frames >= self.st.next_ckpt_frame;
+            if done || ckpt_due || snapshot_due {
                 while self.st.next_ckpt_frame <= frames && tc.checkpoint_every_frames > 0 {
                     self.st.next_ckpt_frame += tc.checkpoint_every_frames;
                 }
@@ -597,6 +638,10 @@ impl Trainer {
                 break;
             }
         }
+        // The eval curve ends at the run's last frame, not one interval before it.
+        if evaluates && self.st.next_eval_frame - tc.eval_every_frames < self.frames() {
+            self.write_eval()?;
+        }
         if tc.report_every_frames == 0 {
             self.report()?;
         }
@@ -605,50 +650,5 @@ impl Trainer {
             eprintln!();
         }
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The acting path (`obs_tensor`) and the training path (`batch_tensors`) turn the same HWC
-    /// frame into the same CHW input in [−0.5, 0.5] (a divergence between the two once slipped
-    /// past the pixel smoke test: the actor tolerated its offset).
-    #[test]
-    fn acting_and_training_see_a_frame_alike() {
-        let (h, w, c) = (2, 3, 3);
-        let pixels: Vec<u8> = (0..h * w * c).map(|i| (i * 15) as u8).collect();
-        let space = ObsSpace::Pixels {
-            height: h,
-            width: w,
-            channels: c,
-        };
-        let dev = Device::Cpu;
-        let obs = EnvObs {
-            pixels: pixels.clone(),
-            state: vec![],
-        };
-        let acting = obs_tensor(&obs, &space, &dev).unwrap();
-        let raw = RawBatch {
-            batch: 1,
-            length: 1,
-            pixels: pixels.clone(),
-            state: vec![],
-            action: vec![0.0; 2],
-            reward: vec![0.0],
-            discount: vec![1.0],
-            is_first: vec![1.0],
-        };
-        let training = batch_tensors(&raw, &space, 2, &dev).unwrap().obs;
-        assert_eq!(training.dims(), &[1, 1, c, h, w]);
-        let a: Vec<f32> = acting.flatten_all().unwrap().to_vec1().unwrap();
-        let t: Vec<f32> = training.flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(a, t);
-        // Channel ch of pixel (y, x) is byte (y·W + x)·C + ch, scaled to v/255 − 0.5.
-        for (y, x, ch) in [(0, 0, 0), (1, 2, 1), (0, 1, 2)] {
-            let byte = pixels[(y * w + x) * c + ch];
-            assert_eq!(a[(ch * h + y) * w + x], byte as f32 / 255.0 - 0.5);
-        }
     }
 }

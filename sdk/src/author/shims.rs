@@ -191,10 +191,15 @@ unsafe extern "C" fn explorer_create<T: Explorer>(
     error_capacity: usize,
 ) -> RvStatus {
     create_instance(config_toml, out_instance, error, error_capacity, |cfg| {
-        let dims = dims
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("dims is NULL"))?;
-        T::create(cfg, dims)
+        if dims.is_null() {
+            return Err(PluginError::invalid("dims is NULL"));
+        }
+        // Read only the part the host filled (`struct_size`); fields it predates stay 0.
+        let mut d = RvExplorerDims::default();
+        let given = (*dims).struct_size as usize;
+        let n = given.min(core::mem::size_of::<RvExplorerDims>());
+        core::ptr::copy_nonoverlapping(dims as *const u8, &mut d as *mut _ as *mut u8, n);
+        T::create(cfg, &d)
     })
 }
 

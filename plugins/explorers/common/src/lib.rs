@@ -753,6 +753,7 @@ pub mod testing {
             embed_dim: embed,
             action_dim: action,
             seed,
+            ..Default::default()
         }
     }
 }

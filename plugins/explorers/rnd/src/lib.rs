@@ -37,11 +37,12 @@ const BN_EPS: f64 = 1e-5;
 #[serde(deny_unknown_fields, default)]
 pub struct RndConfig {
     /// Shape of one observation as the host passes it: `[C, H, W]` for frames (a CNN encoder) or
-    /// `[D]` for state vectors (an MLP encoder). Default `[3, 64, 64]`.
+    /// `[D]` for state vectors (an MLP encoder). Default (empty): the shape in the host's dims.
     pub obs_shape: Vec<usize>,
     /// CNN channels of the first layer, doubled per layer (the world model's `cnn_depth`: 48).
     pub cnn_depth: usize,
-    /// CNN kernel sizes, stride 2, no padding (64×64: `[4, 4, 4, 4]`; 32×32: `[4, 4, 4]`).
+    /// CNN kernel sizes, stride 2, no padding. Default (empty): the world model's presets',
+    /// `[4, 4, 4]` for frames up to 32×32, else `[4, 4, 4, 4]`.
     pub cnn_kernels: Vec<usize>,
     /// MLP encoder (state observations): ELU layers and units (the world model's: 4 × 400).
     pub mlp_layers: usize,
@@ -62,9 +63,9 @@ pub struct RndConfig {
 impl Default for RndConfig {
     fn default() -> Self {
         RndConfig {
-            obs_shape: vec![3, 64, 64],
+            obs_shape: vec![],
             cnn_depth: 48,
-            cnn_kernels: vec![4, 4, 4, 4],
+            cnn_kernels: vec![],
             mlp_layers: 4,
             mlp_units: 400,
             head_units: vec![1536, 1536],
@@ -420,7 +421,23 @@ impl Explorer for Rnd {
     const HAS_STATE: bool = true;
 
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self> {
-        let cfg: RndConfig = parse_config(config_toml, "rnd")?;
+        let mut cfg: RndConfig = parse_config(config_toml, "rnd")?;
+        if cfg.obs_shape.is_empty() {
+            cfg.obs_shape = match (dims.obs_channels, dims.obs_height, dims.obs_width) {
+                (0, _, _) if dims.obs_state_dim > 0 => vec![dims.obs_state_dim as usize],
+                (c, h, w) if c > 0 => vec![c as usize, h as usize, w as usize],
+                _ => {
+                    return Err(PluginError::config(
+                        "rnd config: the host gave no observation shape; set `obs_shape` \
+                         ([C, H, W] or [D])",
+                    ))
+                }
+            };
+        }
+        if cfg.cnn_kernels.is_empty() {
+            let small = cfg.obs_shape.get(1).is_some_and(|&h| h <= 32);
+            cfg.cnn_kernels = if small { vec![4; 3] } else { vec![4; 4] };
+        }
         Rnd::new(cfg, dims.seed)
     }
 

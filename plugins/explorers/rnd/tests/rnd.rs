@@ -132,7 +132,12 @@ fn batch_norm_normalises_each_channel_and_clamps() {
 #[test]
 fn frames_of_64_and_32_pixels() {
     // The reference layout: 64×64×3, depth 48, [4, 4, 4, 4] → 1536, head 1536, 1536, 512.
-    let shapes = param_shapes(&RndConfig::default()).unwrap();
+    let reference = RndConfig {
+        obs_shape: vec![3, 64, 64],
+        cnn_kernels: vec![4; 4],
+        ..Default::default()
+    };
+    let shapes = param_shapes(&reference).unwrap();
     let get = |n: &str| shapes.iter().find(|(k, _)| k == n).unwrap().1.clone();
     assert_eq!(get("conv3.weight"), [384, 192, 4, 4]);
     assert_eq!(get("fc0.weight"), [1536, 1536]);
@@ -161,7 +166,9 @@ fn frames_of_64_and_32_pixels() {
     let r = with_out(&[b, t], |o| p.relabel(&obs.inputs(), o)).unwrap();
     assert!(r.iter().all(|&x| x > 0.0 && x.is_finite()));
     // [4, 4, 4, 4] does not fit 32×32: the error names the key and a fitting list.
-    let e = Rnd::create("obs_shape = [3, 32, 32]", &d(6)).err().unwrap();
+    let e = Rnd::create("obs_shape = [3, 32, 32]\ncnn_kernels = [4, 4, 4, 4]", &d(6))
+        .err()
+        .unwrap();
     assert_eq!(e.status, RV_ERR_CONFIG);
     assert!(
         e.message.contains("cnn_kernels") && e.message.contains("[4, 4, 4]"),
@@ -216,6 +223,12 @@ fn refuses_bad_inputs_and_configs() {
     );
     let e = Rnd::create("obs_shape = [3, 64]", &d(1)).err().unwrap();
     assert!(e.message.contains("obs_shape"), "{}", e.message);
+    // Without `obs_shape` the host's dims give it; a host that gave none is told to set it.
+    let e = Rnd::create("", &d(1)).err().unwrap();
+    assert!(e.message.contains("set `obs_shape`"), "{}", e.message);
+    let mut px = d(1);
+    (px.obs_channels, px.obs_height, px.obs_width) = (3, 32, 32);
+    assert!(Rnd::create("cnn_depth = 4\nhead_units = [8]\nrep_dim = 4", &px).is_ok());
     let e = Rnd::create("rnd_scale = 2.0", &d(1)).err().unwrap();
     assert!(e.message.contains("rnd_scale"), "{}", e.message);
 }
