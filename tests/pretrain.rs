@@ -352,7 +352,7 @@ fn every_shipped_explorer_pretrains_end_to_end_at_the_tiny_preset() {
         cfg.explore = Some(ExploreConfig {
             id: name.to_string(),
             config: config.to_string(),
-            snapshots: vec![],
+            ..Default::default()
         });
         let mut t = trainer(cfg, &build_dir(), run.path()).unwrap();
         let actor0 = t.agent.actor_opt.vars()[0].1.as_tensor().copy().unwrap();

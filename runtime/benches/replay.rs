@@ -73,7 +73,7 @@ fn episode(spec: &ReplaySpec, e: usize) -> Episode {
         let action: Vec<f32> = (0..ACTIONS)
             .map(|i| if t == 0 { 0.0 } else { ((t + i) as f32).sin() })
             .collect();
-        ep.push(&frame, &state, &action, 0.001 * t as f32, 1.0);
+        ep.push(&frame, &state, &action, 0.001 * t as f32, 1.0, &[]);
     }
     ep
 }
@@ -94,11 +94,13 @@ fn fill(dir: &Path, name: &'static str, space: ObsSpace, episodes: usize) -> Var
             pixels: (height, width, channels),
             state_dim: 0,
             action_dim: ACTIONS,
+            context_dim: 0,
         },
         ObsSpace::State { dim } => ReplaySpec {
             pixels: (0, 0, 0),
             state_dim: dim,
             action_dim: ACTIONS,
+            context_dim: 0,
         },
     };
     let mut replay = Replay::open(&dir.join(name), spec, usize::MAX, LENGTH).unwrap();

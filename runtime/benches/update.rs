@@ -78,6 +78,7 @@ fn main() {
         action: rng.uniform_tensor((b, t, a), -1.0, 1.0, &dev).unwrap(),
         reward: rng.normal_tensor((b, t), &dev).unwrap(),
         is_first: Tensor::from_vec(first, (b, t), &dev).unwrap(),
+        context: None,
     };
     // Start states for the actor-critic: the posterior of one world-model pass.
     let mut m = UpdateMetrics::default();

@@ -68,6 +68,10 @@
 // Capability: during pre-training the host acts uniformly at random (the random-action baseline).
 #define RV_CAP_RANDOM_ACTIONS (1 << 5)
 
+// Capability (with `RV_CAP_CONTEXT`): the host's critic predicts successor features ψ of
+// `context_dim` values, the value is ψ·context and the critic learns by squared error (APS).
+#define RV_CAP_SUCCESSOR_FEATURES (1 << 6)
+
 // Planner mode: acting while collecting data (exploration noise allowed).
 #define RV_PLAN_EXPLORE 0
 

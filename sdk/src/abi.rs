@@ -68,6 +68,9 @@ pub const RV_CAP_CONTEXT: u64 = 1 << 3;
 pub const RV_CAP_STATE: u64 = 1 << 4;
 /// Capability: during pre-training the host acts uniformly at random (the random-action baseline).
 pub const RV_CAP_RANDOM_ACTIONS: u64 = 1 << 5;
+/// Capability (with `RV_CAP_CONTEXT`): the host's critic predicts successor features ψ of
+/// `context_dim` values, the value is ψ·context and the critic learns by squared error (APS).
+pub const RV_CAP_SUCCESSOR_FEATURES: u64 = 1 << 6;
 
 /// Planner mode: acting while collecting data (exploration noise allowed).
 pub const RV_PLAN_EXPLORE: u32 = 0;

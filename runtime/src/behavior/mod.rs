@@ -36,6 +36,12 @@ pub struct BehaviorConfig {
     pub actor_opt: AdamConfig,
     #[serde(deserialize_with = "behavior_opt")]
     pub critic_opt: AdamConfig,
+    /// Size of the policy context (a skill) the actor and critic also see; set from the
+    /// explorer (DIAYN 50, APS 5), 0 without one.
+    pub context_dim: usize,
+    /// The critic predicts successor features ψ (`context_dim` outputs), its value is ψ·context
+    /// and it learns by squared error (APS); set from the explorer.
+    pub successor_features: bool,
 }
 
 /// A partial `actor_opt` / `critic_opt` table keeps the behaviour's defaults (lr 8e-5) for the
@@ -77,6 +83,8 @@ impl Default for BehaviorConfig {
             reward_norm: RewardNormConfig::default(),
             actor_opt: AdamConfig::with_lr(8e-5),
             critic_opt: AdamConfig::with_lr(8e-5),
+            context_dim: 0,
+            successor_features: false,
         }
     }
 }
@@ -164,6 +172,8 @@ pub struct Imagined {
     pub states: Vec<State>,
     pub dists: Vec<TruncNormal>,
     pub actions: Vec<Tensor>,
+    /// (N, K): each start's policy context, constant along the rollout (skill agents).
+    pub context: Option<Tensor>,
 }
 
 impl Imagined {
@@ -190,6 +200,51 @@ impl Imagined {
             .collect::<Result<_>>()?;
         Tensor::stack(&v, 0)
     }
+
+    /// A critic at every step, (H+1, N): on the features and the context when there is one,
+    /// and with successor features the value ψ·context.
+    pub fn values(&self, critic: &Mlp) -> Result<Tensor> {
+        let v: Vec<Tensor> = self
+            .states
+            .iter()
+            .map(|s| {
+                value(
+                    critic,
+                    &s.stoch,
+                    &self.with_context(&s.deter)?,
+                    &self.context,
+                )
+            })
+            .collect::<Result<_>>()?;
+        Tensor::stack(&v, 0)
+    }
+
+    /// `x` (.., N, D) with the context appended (the second part of a behaviour head's input).
+    pub fn with_context(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.context {
+            None => Ok(x.clone()),
+            Some(c) => {
+                let c = c.broadcast_as(
+                    x.dims()[..x.rank() - 1]
+                        .iter()
+                        .copied()
+                        .chain([c.dim(1)?])
+                        .collect::<Vec<_>>(),
+                )?;
+                Tensor::cat(&[x, &c.contiguous()?], D::Minus1)
+            }
+        }
+    }
+}
+
+/// A critic's value on (stoch, deter ⊕ context) inputs (.., N, ·): its single output, or with
+/// successor features (as many outputs as the context) ψ·context.
+fn value(critic: &Mlp, stoch: &Tensor, rest: &Tensor, context: &Option<Tensor>) -> Result<Tensor> {
+    let out = critic.forward_cat(stoch, rest)?;
+    match context {
+        Some(c) if out.dim(D::Minus1)? > 1 => out.broadcast_mul(c)?.sum(D::Minus1),
+        _ => out.squeeze(D::Minus1),
+    }
 }
 
 /// Rolls the prior for `horizon` steps from `start` (detached) with actions sampled from the
@@ -199,6 +254,7 @@ pub fn imagine(
     wm: &WorldModel,
     actor: &Actor,
     start: &State,
+    context: Option<Tensor>,
     horizon: usize,
     noise: &mut dyn Noise,
 ) -> Result<Imagined> {
@@ -208,7 +264,10 @@ pub fn imagine(
     let actor = actor.steps();
     for _ in 0..horizon {
         let prev = states.last().unwrap();
-        let f = wm.rssm.state_feat(&prev.detach())?;
+        let mut f = wm.rssm.state_feat(&prev.detach())?;
+        if let Some(c) = &context {
+            f = Tensor::cat(&[&f, c], D::Minus1)?;
+        }
         let d = actor.dist(&f)?;
         let eps = noise.normal(d.mean.dims(), f.device())?;
         let a = d.sample(&eps)?;
@@ -220,6 +279,7 @@ pub fn imagine(
         states,
         dists,
         actions,
+        context,
     })
 }
 
@@ -300,9 +360,16 @@ pub fn ac_losses(
         let v: Vec<Tensor> = imag.states[..h].iter().map(|s| part(s).detach()).collect();
         Tensor::stack(&v, 0)
     };
-    let v = critic.forward_cat(&stack(|s| &s.stoch)?, &stack(|s| &s.deter)?)?; // (H, N, 1)
-    let lp = unit_normal_log_prob(&target.detach().unsqueeze(D::Minus1)?, &v, 1)?;
-    let critic_loss = lp.broadcast_mul(&w.narrow(0, 0, h)?)?.mean_all()?.neg()?;
+    let rest = imag.with_context(&stack(|s| &s.deter)?)?;
+    let v = value(critic, &stack(|s| &s.stoch)?, &rest, &imag.context)?; // (H, N)
+    let critic_loss = if cfg.successor_features {
+        // APS: squared error of ψ·context against the λ-return.
+        let err = (v - target.detach())?.sqr()?;
+        err.broadcast_mul(&w.narrow(0, 0, h)?)?.mean_all()?
+    } else {
+        let lp = unit_normal_log_prob(&target.detach(), &v, 0)?;
+        lp.broadcast_mul(&w.narrow(0, 0, h)?)?.mean_all()?.neg()?
+    };
     let info = AcLosses {
         actor_loss: actor_loss.to_scalar::<f32>()?,
         critic_loss: critic_loss.to_scalar::<f32>()?,

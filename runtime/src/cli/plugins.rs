@@ -105,6 +105,7 @@ fn flag_names(flags: u64) -> String {
         (RV_CAP_CONTEXT, "context"),
         (RV_CAP_STATE, "state"),
         (RV_CAP_RANDOM_ACTIONS, "random_actions"),
+        (RV_CAP_SUCCESSOR_FEATURES, "successor_features"),
     ];
     let on: Vec<&str> = names
         .iter()

@@ -39,6 +39,8 @@ pub struct Batch {
     pub reward: Tensor,
     /// (B, T) as f32 0/1.
     pub is_first: Tensor,
+    /// (B, T, K): the policy context the agent acted with (skill agents only).
+    pub context: Option<Tensor>,
 }
 
 impl Batch {

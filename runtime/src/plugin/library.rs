@@ -187,6 +187,13 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             if f & RV_CAP_REWARD_VJP != 0 && f & RV_CAP_REWARD == 0 {
                 return Err(bad(idr, "reward_vjp needs reward".into()));
             }
+            if f & RV_CAP_SUCCESSOR_FEATURES != 0 && f & RV_CAP_CONTEXT == 0 {
+                return Err(bad(
+                    idr,
+                    "RV_CAP_SUCCESSOR_FEATURES needs RV_CAP_CONTEXT (the features are per context dimension)"
+                        .into(),
+                ));
+            }
             VtablePtr::Explorer(v)
         }
         Kind::Planner => {

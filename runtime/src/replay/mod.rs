@@ -16,7 +16,9 @@
 //! besides the index.
 //!
 //! Alignment (DreamerV2): entry t holds o_t, the action a_t that led to o_t (zeros at t = 0),
-//! the reward r_t received on entering o_t (0 at t = 0) and the discount. Sampling: an episode
+//! the reward r_t received on entering o_t (0 at t = 0), the discount, and the policy context
+//! (a skill) a_t was chosen with (entry 0: the episode's first; none for most runs:
+//! `context_dim` 0). Sampling: an episode
 //! uniformly over episodes, a start uniformly in [0, entries − length], `is_first` only at the
 //! window's first step; episodes with fewer than `minlen` steps are not sampled.
 
@@ -30,8 +32,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use reverie_nn::Rng;
 
-const MAGIC: &[u8; 8] = b"RVREPLY1";
-const HEADER: usize = 8 + 4 * 6;
+/// Format 2 adds `context_dim` to the header and the context array after the discounts; format 1
+/// files (no context) are still read.
+const MAGIC: &[u8; 8] = b"RVREPLY2";
+const MAGIC_V1: &[u8; 8] = b"RVREPLY1";
+const HEADER: usize = 8 + 4 * 7;
+const HEADER_V1: usize = 8 + 4 * 6;
 
 /// What one replay entry holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,6 +46,7 @@ pub struct ReplaySpec {
     pub pixels: (usize, usize, usize),
     pub state_dim: usize,
     pub action_dim: usize,
+    pub context_dim: usize,
 }
 
 impl ReplaySpec {
@@ -56,6 +63,7 @@ pub struct Episode {
     pub action: Vec<f32>,
     pub reward: Vec<f32>,
     pub discount: Vec<f32>,
+    pub context: Vec<f32>,
 }
 
 impl Episode {
@@ -73,12 +81,14 @@ impl Episode {
         action: &[f32],
         reward: f32,
         discount: f32,
+        context: &[f32],
     ) {
         self.pixels.extend_from_slice(pixels);
         self.state.extend_from_slice(state);
         self.action.extend_from_slice(action);
         self.reward.push(reward);
         self.discount.push(discount);
+        self.context.extend_from_slice(context);
     }
     pub fn clear(&mut self) {
         *self = Episode::default();
@@ -90,6 +100,8 @@ struct EpisodeFile {
     id: u64,
     entries: usize,
     path: PathBuf,
+    /// Header bytes (the format's).
+    header: usize,
 }
 
 /// A sampled batch in host memory, batch-major (B, T, ...). Pixels stay u8 HWC.
@@ -103,6 +115,8 @@ pub struct RawBatch {
     pub reward: Vec<f32>,
     pub discount: Vec<f32>,
     pub is_first: Vec<f32>,
+    /// (B, T, context_dim), empty without a context.
+    pub context: Vec<f32>,
 }
 
 pub struct Replay {
@@ -119,13 +133,15 @@ pub struct Replay {
     pinned: Option<u64>,
 }
 
-fn offsets(spec: &ReplaySpec, n: usize) -> [usize; 5] {
-    let px = HEADER;
+/// Byte offsets of pixels, states, actions, rewards, discounts, contexts and the file's end.
+fn offsets(spec: &ReplaySpec, n: usize, header: usize) -> [usize; 7] {
+    let px = header;
     let st = px + n * spec.pixel_len();
     let ac = st + 4 * n * spec.state_dim;
     let rw = ac + 4 * n * spec.action_dim;
     let dc = rw + 4 * n;
-    [px, st, ac, rw, dc]
+    let cx = dc + 4 * n;
+    [px, st, ac, rw, dc, cx, cx + 4 * n * spec.context_dim]
 }
 
 fn f32_bytes(v: &[f32]) -> impl Iterator<Item = u8> + '_ {
@@ -226,11 +242,12 @@ impl Replay {
             let id: u64 = rest
                 .parse()
                 .with_context(|| format!("bad replay file {name}"))?;
-            let entries = Self::check_header(&e.path(), spec)?;
+            let (entries, header) = Self::check_header(&e.path(), spec)?;
             found.push(EpisodeFile {
                 id,
                 entries,
                 path: e.path(),
+                header,
             });
         }
         found.sort_by_key(|e| e.id);
@@ -259,13 +276,20 @@ impl Replay {
         }
     }
 
-    fn check_header(path: &Path, spec: &ReplaySpec) -> Result<usize> {
+    /// Validates an episode file against the run's spec; returns (entries, header bytes).
+    fn check_header(path: &Path, spec: &ReplaySpec) -> Result<(usize, usize)> {
         let f = File::open(path)?;
         let mut h = [0u8; HEADER];
-        f.read_exact_at(&mut h, 0)
+        f.read_exact_at(&mut h[..HEADER_V1], 0)
             .with_context(|| format!("reading {}", path.display()))?;
-        if &h[..8] != MAGIC {
-            bail!("{}: not a reverie replay episode", path.display());
+        let header = match &h[..8] {
+            m if m == MAGIC => HEADER,
+            m if m == MAGIC_V1 => HEADER_V1,
+            _ => bail!("{}: not a reverie replay episode", path.display()),
+        };
+        if header == HEADER {
+            f.read_exact_at(&mut h[HEADER_V1..], HEADER_V1 as u64)
+                .with_context(|| format!("reading {}", path.display()))?;
         }
         let w =
             |i: usize| u32::from_le_bytes(h[8 + 4 * i..12 + 4 * i].try_into().unwrap()) as usize;
@@ -273,6 +297,7 @@ impl Replay {
             pixels: (w(1), w(2), w(3)),
             state_dim: w(4),
             action_dim: w(5),
+            context_dim: if header == HEADER { w(6) } else { 0 },
         };
         if got != *spec {
             bail!(
@@ -283,12 +308,12 @@ impl Replay {
             );
         }
         let n = w(0);
-        let want = offsets(spec, n)[4] + 4 * n;
+        let want = offsets(spec, n, header)[6];
         let len = f.metadata()?.len() as usize;
         if len != want {
             bail!("{}: {len} bytes, {want} expected", path.display());
         }
-        Ok(n)
+        Ok((n, header))
     }
 
     pub fn spec(&self) -> &ReplaySpec {
@@ -327,10 +352,11 @@ impl Replay {
             || ep.state.len() != n * s.state_dim
             || ep.action.len() != n * s.action_dim
             || ep.discount.len() != n
+            || ep.context.len() != n * s.context_dim
         {
             bail!("episode arrays do not match the replay spec");
         }
-        let mut bytes = Vec::with_capacity(offsets(s, n)[4] + 4 * n);
+        let mut bytes = Vec::with_capacity(offsets(s, n, HEADER)[6]);
         bytes.extend_from_slice(MAGIC);
         for v in [
             n,
@@ -339,6 +365,7 @@ impl Replay {
             s.pixels.2,
             s.state_dim,
             s.action_dim,
+            s.context_dim,
         ] {
             bytes.extend_from_slice(&(v as u32).to_le_bytes());
         }
@@ -347,6 +374,7 @@ impl Replay {
         bytes.extend(f32_bytes(&ep.action));
         bytes.extend(f32_bytes(&ep.reward));
         bytes.extend(f32_bytes(&ep.discount));
+        bytes.extend(f32_bytes(&ep.context));
         let id = self.next_id;
         let path = self.path(id);
         atomic_write(&path, &bytes)?;
@@ -356,6 +384,7 @@ impl Replay {
             id,
             entries: n,
             path,
+            header: HEADER,
         });
         self.evict();
         self.delete_unreferenced()
@@ -410,12 +439,13 @@ impl Replay {
             reward: Vec::with_capacity(batch * length),
             discount: Vec::with_capacity(batch * length),
             is_first: Vec::with_capacity(batch * length),
+            context: Vec::with_capacity(batch * length * s.context_dim),
         };
         for _ in 0..batch {
             let e = eps[rng.below(eps.len() as u64) as usize];
             let start = rng.below((e.entries - length + 1) as u64) as usize;
             let f = File::open(&e.path).with_context(|| format!("opening {}", e.path.display()))?;
-            let [px, st, ac, rw, dc] = offsets(&s, e.entries);
+            let [px, st, ac, rw, dc, cx, _] = offsets(&s, e.entries, e.header);
             if s.pixel_len() > 0 {
                 let mut buf = vec![0u8; length * s.pixel_len()];
                 f.read_exact_at(&mut buf, (px + start * s.pixel_len()) as u64)?;
@@ -435,6 +465,12 @@ impl Replay {
             )?;
             read_f32s(&f, rw + 4 * start, length, &mut out.reward)?;
             read_f32s(&f, dc + 4 * start, length, &mut out.discount)?;
+            read_f32s(
+                &f,
+                cx + 4 * start * s.context_dim,
+                length * s.context_dim,
+                &mut out.context,
+            )?;
             out.is_first.push(1.0);
             out.is_first.extend(std::iter::repeat_n(0.0, length - 1));
         }
@@ -447,7 +483,7 @@ impl Replay {
         let s = self.spec;
         let n = e.entries;
         let f = File::open(&e.path)?;
-        let [px, st, ac, rw, dc] = offsets(&s, n);
+        let [px, st, ac, rw, dc, cx, _] = offsets(&s, n, e.header);
         let mut ep = Episode {
             pixels: vec![0u8; n * s.pixel_len()],
             ..Default::default()
@@ -457,6 +493,7 @@ impl Replay {
         read_f32s(&f, ac, n * s.action_dim, &mut ep.action)?;
         read_f32s(&f, rw, n, &mut ep.reward)?;
         read_f32s(&f, dc, n, &mut ep.discount)?;
+        read_f32s(&f, cx, n * s.context_dim, &mut ep.context)?;
         Ok(ep)
     }
 }
@@ -470,6 +507,7 @@ mod tests {
             pixels: (2, 2, 3),
             state_dim: 1,
             action_dim: 2,
+            context_dim: 3,
         }
     }
 
@@ -483,9 +521,45 @@ mod tests {
                 &[t as f32, -(t as f32)],
                 t as f32,
                 1.0,
+                &[id, t as f32, 0.5],
             );
         }
         ep
+    }
+
+    /// A format-1 file (no context) of `episode(id, steps)` under a context-free spec.
+    fn v1_file(path: &Path, id: f32, steps: usize) {
+        let ep = episode(id, steps);
+        let n = ep.len();
+        let mut bytes = MAGIC_V1.to_vec();
+        for v in [n, 2, 2, 3, 1, 2] {
+            bytes.extend_from_slice(&(v as u32).to_le_bytes());
+        }
+        bytes.extend_from_slice(&ep.pixels);
+        for a in [&ep.state, &ep.action, &ep.reward, &ep.discount] {
+            bytes.extend(f32_bytes(a));
+        }
+        std::fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn format_1_episodes_are_still_read() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        v1_file(&dir.path().join("ep_00000000.bin"), 4.0, 8);
+        let plain = ReplaySpec {
+            context_dim: 0,
+            ..spec()
+        };
+        let r = Replay::open(dir.path(), plain, 1000, 5)?;
+        let ep = r.read_episode(0)?;
+        assert_eq!(ep.state, episode(4.0, 8).state);
+        assert!(ep.context.is_empty());
+        let b = r.sample(&mut Rng::new(1), 2, 5)?;
+        assert!(b.context.is_empty() && b.state.len() == 10);
+        // The same file under a spec with a context is refused, naming both specs.
+        let e = Replay::open(dir.path(), spec(), 1000, 5).err().unwrap();
+        assert!(format!("{e:#}").contains("differs from the run's"), "{e:#}");
+        Ok(())
     }
 
     #[test]
@@ -511,6 +585,10 @@ mod tests {
                 assert_eq!(*s, 1000.0 + t0 + k as f32);
                 assert_eq!(b.reward[i * 6 + k], t0 + k as f32);
                 assert_eq!(b.action[(i * 6 + k) * 2], t0 + k as f32);
+                assert_eq!(
+                    b.context[(i * 6 + k) * 3..(i * 6 + k + 1) * 3],
+                    [1.0, t0 + k as f32, 0.5]
+                );
                 assert_eq!(
                     b.pixels[(i * 6 + k) * 12],
                     (t0 as u8 + k as u8).wrapping_add(1)

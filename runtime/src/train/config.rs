@@ -96,7 +96,7 @@ impl Default for EnvConfig {
 
 /// Reward-free pre-training with an explorer plugin. A config with this section is a
 /// pre-training run: the env's reward never reaches the agent, the explorer's does.
-#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExploreConfig {
     /// The explorer: plugin id, short name (`lbs`) or library path.
@@ -106,6 +106,20 @@ pub struct ExploreConfig {
     /// Frames at which a snapshot is kept in `snapshots/<frames>/` (taken at the first episode
     /// end at or after each; the reference keeps 100k, 500k, 1M and 2M).
     pub snapshots: Vec<u64>,
+    /// A skill explorer's context is drawn at every episode start and every this many agent
+    /// steps (the reference's `update_skill_every_step`, 50).
+    pub context_every_steps: u64,
+}
+
+impl Default for ExploreConfig {
+    fn default() -> Self {
+        ExploreConfig {
+            id: String::new(),
+            config: String::new(),
+            snapshots: vec![],
+            context_every_steps: 50,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]

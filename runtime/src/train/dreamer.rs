@@ -23,6 +23,11 @@ pub trait ImaginedReward {
         imag: &Imagined,
         grad: &Tensor,
     ) -> anyhow::Result<Option<Vec<(Tensor, Tensor)>>>;
+    /// Contexts (N, K) for `n` imagination starts, one drawn per start (skill agents), or
+    /// `None` without a context.
+    fn contexts(&mut self, _n: usize) -> anyhow::Result<Option<Tensor>> {
+        Ok(None)
+    }
 }
 
 fn plugin_err(e: anyhow::Error) -> candle_core::Error {
@@ -78,9 +83,18 @@ pub struct LearnerCounters {
 #[derive(Clone, Debug)]
 pub enum ActState {
     /// Acting through candle's graph ops (with `REVERIE_KERNELS=0`).
-    Candle { latent: State, action: Tensor },
+    Candle(CandleActState),
     /// Acting through the host engine [`ActNet`].
     Host(ActLatent),
+}
+
+/// The candle acting path's carried state.
+#[derive(Clone, Debug)]
+pub struct CandleActState {
+    pub latent: State,
+    pub action: Tensor,
+    /// (1, K): the skill the actor is conditioned on (skill agents).
+    pub context: Option<Tensor>,
 }
 
 /// The layers `act` reads, as the host engine takes them.
@@ -148,43 +162,46 @@ impl Dreamer {
         dev: &Device,
     ) -> Result<Self> {
         let mut store = ParamStore::new();
+        let b = &cfg.behavior;
+        // The behaviour heads see the features and the context (skill agents); a successor-
+        // feature critic has one output per context dimension.
+        let heads = |vb: &mut Vb, feat: usize| -> Result<(Actor, Mlp, Mlp)> {
+            let input = feat + b.context_dim;
+            let out = if b.successor_features {
+                b.context_dim.max(1)
+            } else {
+                1
+            };
+            let actor = Actor::new(&mut vb.pp("actor"), input, action_dim, b)?;
+            let critic = Mlp::new(
+                &mut vb.pp("critic"),
+                input,
+                b.critic.units,
+                b.critic.layers,
+                Some(out),
+            )?;
+            let slow = Mlp::new(
+                &mut vb.pp("critic_slow"),
+                input,
+                b.critic.units,
+                b.critic.layers,
+                Some(out),
+            )?;
+            Ok((actor, critic, slow))
+        };
         let (wm, actor, critic) = {
             let mut vb = Vb::trainable(&mut store, rng, dev);
             let wm = WorldModel::new(&mut vb, &cfg.model, obs, action_dim)?;
-            let feat = wm.feat_dim();
-            let b = &cfg.behavior;
-            let actor = Actor::new(&mut vb.pp("actor"), feat, action_dim, b)?;
-            let critic = Mlp::new(
-                &mut vb.pp("critic"),
-                feat,
-                b.critic.units,
-                b.critic.layers,
-                Some(1),
-            )?;
-            Mlp::new(
-                &mut vb.pp("critic_slow"),
-                feat,
-                b.critic.units,
-                b.critic.layers,
-                Some(1),
-            )?;
+            let (actor, critic, _) = heads(&mut vb, wm.feat_dim())?;
             (wm, actor, critic)
         };
-        // The slow critic starts as a copy of the critic (deepcopy in the reference).
+        // The slow critic starts as a copy of the critic (the reference builds it separately and
+        // copies the critic into it at update 0).
         store.copy_prefix("critic.", "critic_slow.")?;
         let (wm_frozen, actor_frozen, slow_critic) = {
             let mut vb = Vb::frozen(&mut store, dev);
             let wm_frozen = WorldModel::new(&mut vb, &cfg.model, obs, action_dim)?;
-            let feat = wm_frozen.feat_dim();
-            let b = &cfg.behavior;
-            let actor_frozen = Actor::new(&mut vb.pp("actor"), feat, action_dim, b)?;
-            let slow = Mlp::new(
-                &mut vb.pp("critic_slow"),
-                feat,
-                b.critic.units,
-                b.critic.layers,
-                Some(1),
-            )?;
+            let (actor_frozen, _, slow) = heads(&mut vb, wm_frozen.feat_dim())?;
             (wm_frozen, actor_frozen, slow)
         };
         let group = |prefixes: &[&str]| -> Vec<(String, candle_core::Var)> {
@@ -314,13 +331,31 @@ impl Dreamer {
         noise: &mut dyn Noise,
     ) -> Result<(Tensor, Tensor, AcLosses, Imagined)> {
         let b = self.cfg.behavior.clone();
-        let imag = imagine(&self.wm_frozen, &self.actor, start, b.imag_horizon, noise)?;
+        let mut source = source;
+        let context = match source.as_mut() {
+            Some(s) => s.contexts(start.deter.dim(0)?).map_err(plugin_err)?,
+            None => None,
+        };
+        if context.as_ref().map_or(0, |c| c.dim(1).unwrap_or(0)) != b.context_dim {
+            return Err(candle_core::Error::Msg(format!(
+                "imagination needs contexts of size {} (agent.behavior.context_dim) from the reward source",
+                b.context_dim
+            )));
+        }
+        let imag = imagine(
+            &self.wm_frozen,
+            &self.actor,
+            start,
+            context,
+            b.imag_horizon,
+            noise,
+        )?;
         let (raw, source) = match source {
             None => (imag.per_step(&self.wm_frozen.reward)?, None), // (H+1, N): the head's mean
             Some(s) => (s.reward(&imag).map_err(plugin_err)?, Some(s)),
         };
         let reward = self.reward_norm.apply(&raw)?;
-        let slow_value = imag.per_step(&self.slow_critic)?;
+        let slow_value = imag.values(&self.slow_critic)?;
         let (mut actor_loss, critic_loss, mut ac) =
             ac_losses(&self.critic, &imag, &reward, &slow_value, &b)?;
         ac.reward_raw_mean = raw.mean_all()?.to_scalar::<f32>()?;
@@ -393,7 +428,7 @@ impl Dreamer {
 
     /// The state before the first `act`: the host engine's unless `REVERIE_KERNELS=0`.
     pub fn initial_act_state(&mut self) -> Result<ActState> {
-        if kernels::enabled() {
+        if kernels::enabled() && self.cfg.behavior.context_dim == 0 {
             self.initial_act_state_host()
         } else {
             self.initial_act_state_candle()
@@ -402,10 +437,29 @@ impl Dreamer {
 
     /// The initial state of the candle acting path.
     pub fn initial_act_state_candle(&self) -> Result<ActState> {
-        Ok(ActState::Candle {
+        Ok(ActState::Candle(CandleActState {
             latent: self.wm.rssm.initial(1, &self.dev)?,
             action: Tensor::zeros((1, self.wm.action_dim), candle_core::DType::F32, &self.dev)?,
-        })
+            context: None,
+        }))
+    }
+
+    /// Conditions the actor on `context` from the next step on (skill agents; their acting
+    /// runs on the candle path, which takes a context).
+    pub fn set_act_context(&self, state: &mut ActState, context: &[f32]) -> Result<()> {
+        match state {
+            ActState::Candle(s) => {
+                s.context = Some(Tensor::from_vec(
+                    context.to_vec(),
+                    (1, context.len()),
+                    &self.dev,
+                )?);
+                Ok(())
+            }
+            ActState::Host(_) => Err(candle_core::Error::Msg(
+                "the host acting engine takes no context; start from initial_act_state".into(),
+            )),
+        }
     }
 
     /// The initial state of the host acting path.
@@ -442,9 +496,7 @@ impl Dreamer {
                 with_f32(obs, |o| net.step(o, is_first, explore, rng, s))?;
                 Ok(s.action.clone())
             }
-            ActState::Candle { latent, action } => {
-                self.act_candle(obs, is_first, latent, action, explore, rng)
-            }
+            ActState::Candle(s) => self.act_candle(obs, is_first, s, explore, rng),
         }
     }
 
@@ -452,16 +504,20 @@ impl Dreamer {
         &self,
         obs: &Tensor,
         is_first: bool,
-        state: &mut State,
-        prev_action: &mut Tensor,
+        s: &mut CandleActState,
         explore: bool,
         rng: &mut Rng,
     ) -> Result<Vec<f32>> {
         let wm = &self.wm_frozen;
         let embed = wm.encoder.forward(obs)?;
         let first = Tensor::new(&[if is_first { 1.0f32 } else { 0.0 }], &self.dev)?;
-        let latent = wm.rssm.obs_step(state, prev_action, &embed, &first, rng)?;
-        let feat = wm.rssm.state_feat(&latent)?;
+        let latent = wm
+            .rssm
+            .obs_step(&s.latent, &s.action, &embed, &first, rng)?;
+        let mut feat = wm.rssm.state_feat(&latent)?;
+        if let Some(c) = &s.context {
+            feat = Tensor::cat(&[&feat, c], candle_core::D::Minus1)?;
+        }
         let dist = self.actor_frozen.dist(&feat)?;
         let action = if explore {
             let eps = rng.normal_tensor(dist.mean.dims(), &self.dev)?;
@@ -470,8 +526,8 @@ impl Dreamer {
             dist.mode()
         };
         let out = action.flatten_all()?.to_vec1::<f32>()?;
-        *state = latent;
-        *prev_action = action;
+        s.latent = latent;
+        s.action = action;
         Ok(out)
     }
 }
@@ -536,6 +592,7 @@ mod tests {
             action: rng.uniform_tensor((b, t, a), -1.0, 1.0, &dev).unwrap(),
             reward: rng.normal_tensor((b, t), &dev).unwrap(),
             is_first: Tensor::from_vec(first, (b, t), &dev).unwrap(),
+            context: None,
         }
     }
 
@@ -713,7 +770,9 @@ mod tests {
                 rng_c.state(),
                 "step {i}: random draws differ"
             );
-            let (ActState::Host(h), ActState::Candle { latent, .. }) = (&host, &cand) else {
+            let (ActState::Host(h), ActState::Candle(CandleActState { latent, .. })) =
+                (&host, &cand)
+            else {
                 unreachable!()
             };
             let deter: Vec<f32> = latent.deter.flatten_all().unwrap().to_vec1().unwrap();

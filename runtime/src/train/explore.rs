@@ -14,8 +14,8 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Tensor, D};
 use reverie_sdk::author::{TensorData, TensorRef};
 use reverie_sdk::{
-    RvExplorerDims, RV_CAP_RANDOM_ACTIONS, RV_CAP_RELABEL, RV_CAP_REWARD, RV_CAP_REWARD_VJP,
-    RV_CAP_STATE,
+    RvExplorerDims, RV_CAP_CONTEXT, RV_CAP_RANDOM_ACTIONS, RV_CAP_RELABEL, RV_CAP_REWARD,
+    RV_CAP_REWARD_VJP, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
 };
 
 use super::dreamer::ImaginedReward;
@@ -24,7 +24,7 @@ use crate::model::{Batch, ObsSpace, WmOutputs, WorldModel};
 use crate::plugin::{Descriptor, Explorer, Library, Registry};
 
 /// Inputs of a replayed batch, available before the world-model step.
-pub const REPLAY_INPUTS: &[&str] = &["obs", "embed", "action", "is_first"];
+pub const REPLAY_INPUTS: &[&str] = &["obs", "embed", "action", "is_first", "context"];
 /// Inputs computed by the world-model step (for explorers that do not relabel).
 pub const MODEL_INPUTS: &[&str] = &[
     "feat",
@@ -35,7 +35,7 @@ pub const MODEL_INPUTS: &[&str] = &[
     "prior_logits",
 ];
 /// Inputs of imagined sequences (`reward`, `reward_vjp`).
-pub const IMAGINED_INPUTS: &[&str] = &["feat", "deter", "stoch", "action"];
+pub const IMAGINED_INPUTS: &[&str] = &["feat", "deter", "stoch", "action", "context"];
 
 /// A host tensor handed to a plugin: shape and f32 data.
 struct Input {
@@ -98,6 +98,13 @@ pub fn resolve(registry: &Registry, name: &str) -> Result<Descriptor> {
     Ok(registry.descriptor(&id)?)
 }
 
+fn batch_context(batch: &Batch) -> Result<&Tensor> {
+    batch
+        .context
+        .as_ref()
+        .context("the replayed batch carries no context (the run has no skill explorer)")
+}
+
 /// A live explorer and how the host drives it.
 pub struct ExplorerHost {
     plugin: Explorer,
@@ -120,6 +127,13 @@ impl ExplorerHost {
             bail!(
                 "explorer {} has RV_CAP_REWARD_VJP but does not declare `feat`: the host asks for \
                  dL/dfeat",
+                desc.id
+            );
+        }
+        if desc.inputs.iter().any(|n| n == "context") && f & RV_CAP_CONTEXT == 0 {
+            bail!(
+                "explorer {} declares input `context` without RV_CAP_CONTEXT: a context exists only \
+                 for explorers that give one",
                 desc.id
             );
         }
@@ -189,6 +203,21 @@ impl ExplorerHost {
         self.desc.flags & RV_CAP_REWARD != 0
     }
 
+    /// Size of the policy context (0 without `RV_CAP_CONTEXT`).
+    pub fn context_dim(&self) -> usize {
+        self.plugin.context_dim()
+    }
+
+    /// Whether the critic predicts successor features (`RV_CAP_SUCCESSOR_FEATURES`).
+    pub fn successor_features(&self) -> bool {
+        self.desc.flags & RV_CAP_SUCCESSOR_FEATURES != 0
+    }
+
+    /// A fresh context (an episode's skill).
+    pub fn sample_context(&mut self) -> Result<Vec<f32>> {
+        Ok(self.plugin.sample_context()?)
+    }
+
     /// The plugin's state blob, if it keeps one (`RV_CAP_STATE`).
     pub fn save(&self) -> Result<Option<Vec<u8>>> {
         if self.desc.flags & RV_CAP_STATE == 0 {
@@ -216,7 +245,8 @@ impl ExplorerHost {
                 "obs" => Input::of(name, &batch.obs)?,
                 "embed" => Input::of(name, &wm.embed(&batch.obs)?)?,
                 "action" => Input::of(name, &batch.action)?,
-                _ => Input::of(name, &batch.is_first)?,
+                "is_first" => Input::of(name, &batch.is_first)?,
+                _ => Input::of(name, batch_context(batch)?)?,
             });
         }
         Ok(v)
@@ -246,6 +276,7 @@ impl ExplorerHost {
                 "embed" => Input::of(name, &out.embed)?,
                 "action" => Input::of(name, &batch.action)?,
                 "is_first" => Input::of(name, &batch.is_first)?,
+                "context" => Input::of(name, batch_context(batch)?)?,
                 "feat" => Input::of(name, &out.feat)?,
                 "deter" => Input::of(name, &o.deter)?,
                 "stoch" => Input::of(name, &o.stoch)?,
@@ -278,6 +309,13 @@ impl ExplorerHost {
                 })?,
                 "deter" => steps(&|t| Ok(imag.states[t].deter.detach()))?,
                 "stoch" => steps(&|t| Ok(imag.states[t].stoch.detach()))?,
+                "context" => {
+                    let c = imag
+                        .context
+                        .as_ref()
+                        .context("imagination carries no context")?;
+                    steps(&|_| Ok(c.clone()))?
+                }
                 // The action that led into state t; none into the start state.
                 _ => steps(&|t| {
                     Ok(match t {
@@ -322,5 +360,21 @@ impl ImaginedReward for ExplorerHost {
             })
             .collect::<Result<Vec<_>>>()
             .map(Some)
+    }
+
+    fn contexts(&mut self, n: usize) -> Result<Option<Tensor>> {
+        let k = self.context_dim();
+        if k == 0 {
+            return Ok(None);
+        }
+        let mut v = Vec::with_capacity(n * k);
+        for _ in 0..n {
+            v.extend(self.sample_context()?);
+        }
+        Ok(Some(Tensor::from_vec(
+            v,
+            (n, k),
+            &candle_core::Device::Cpu,
+        )?))
     }
 }

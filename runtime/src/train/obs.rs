@@ -64,6 +64,10 @@ pub fn batch_tensors(
         action: Tensor::from_vec(raw.action.clone(), (b, t, action_dim), dev)?,
         reward: Tensor::from_vec(raw.reward.clone(), (b, t), dev)?,
         is_first: Tensor::from_vec(raw.is_first.clone(), (b, t), dev)?,
+        context: match raw.context.len() / (b * t).max(1) {
+            0 => None,
+            k => Some(Tensor::from_vec(raw.context.clone(), (b, t, k), dev)?),
+        },
     })
 }
 
@@ -98,6 +102,7 @@ mod tests {
             reward: vec![0.0],
             discount: vec![1.0],
             is_first: vec![1.0],
+            context: vec![],
         };
         let training = batch_tensors(&raw, &space, 2, &dev).unwrap().obs;
         assert_eq!(training.dims(), &[1, 1, c, h, w]);

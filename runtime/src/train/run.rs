@@ -143,9 +143,10 @@ impl Trainer {
         let action_dim = env.spec().action_dim as usize;
         let action_repeat = env.spec().action_repeat.max(1) as u64;
         let dev = Device::Cpu;
+        let mut cfg = cfg;
         let mut rng = Rng::new(cfg.train.seed);
-        let agent = Dreamer::new(&cfg.agent, &space, action_dim, &mut rng, &dev)?;
-        let rng_replay = rng.fork();
+        let rng_start = rng.state();
+        let mut agent = Dreamer::new(&cfg.agent, &space, action_dim, &mut rng, &dev)?;
         let phase = match &cfg.explore {
             None => Phase::Supervised,
             Some(e) => {
@@ -156,6 +157,26 @@ impl Trainer {
                 Phase::Pretrain(Box::new(host))
             }
         };
+        // A skill explorer decides the behaviour heads' context (and critic); the learner is
+        // built again with it, from the same random stream.
+        if let Phase::Pretrain(x) = &phase {
+            let b = &mut cfg.agent.behavior;
+            let (k, sf) = (x.context_dim(), x.successor_features());
+            if (b.context_dim, b.successor_features) != (k, sf) {
+                if b.context_dim != 0 {
+                    bail!(
+                        "agent.behavior.context_dim = {} but explorer {} gives contexts of {k}; \
+                         leave it unset (the explorer sets it)",
+                        b.context_dim,
+                        x.descriptor().id
+                    );
+                }
+                (b.context_dim, b.successor_features) = (k, sf);
+                rng = Rng::from_state(rng_start);
+                agent = Dreamer::new(&cfg.agent, &space, action_dim, &mut rng, &dev)?;
+            }
+        }
+        let rng_replay = rng.fork();
         let pixels = match space {
             ObsSpace::Pixels {
                 height,
@@ -172,6 +193,7 @@ impl Trainer {
             pixels,
             state_dim,
             action_dim,
+            context_dim: cfg.agent.behavior.context_dim,
         };
         let replay = Replay::open(
             &dir.join(REPLAY),
@@ -430,6 +452,19 @@ impl Trainer {
         Ok(extra)
     }
 
+    /// A skill explorer's fresh context, which the actor is conditioned on from now (empty
+    /// without one).
+    fn next_context(&mut self, act: &mut ActState) -> Result<Vec<f32>> {
+        match &mut self.phase {
+            Phase::Pretrain(x) if x.context_dim() > 0 => {
+                let c = x.sample_context()?;
+                self.agent.set_act_context(act, &c)?;
+                Ok(c)
+            }
+            _ => Ok(vec![]),
+        }
+    }
+
     /// Whether the env's reward may be read at all (not in reward-free pre-training).
     fn reward_free(&self) -> bool {
         matches!(self.phase, Phase::Pretrain(_))
@@ -539,18 +574,24 @@ impl Trainer {
             ObsSpace::Pixels { .. } => (true, false),
             ObsSpace::State { .. } => (false, true),
         };
-        let push = |ep: &mut Episode, obs: &EnvObs, a: &[f32], r: f32, d: f32| {
+        let push = |ep: &mut Episode, obs: &EnvObs, a: &[f32], r: f32, d: f32, c: &[f32]| {
             let px: &[u8] = if use_px { &obs.pixels } else { &[] };
             let s: &[f32] = if use_state { &obs.state } else { &[] };
-            ep.push(px, s, a, r, d);
+            ep.push(px, s, a, r, d, c);
         };
+        let context_every = self
+            .cfg
+            .explore
+            .as_ref()
+            .map_or(1, |e| e.context_every_steps.max(1));
         let evaluates = tc.eval_every_frames > 0 && !self.reward_free();
         loop {
             // Episode start.
             self.env.reset(&mut obs)?;
             let mut ep = Episode::default();
-            push(&mut ep, &obs, &zeros, 0.0, 1.0);
             let mut act: ActState = self.agent.initial_act_state()?;
+            let mut context = self.next_context(&mut act)?;
+            push(&mut ep, &obs, &zeros, 0.0, 1.0, &context);
             let mut first = true;
             let mut ret = 0.0f64;
             loop {
@@ -558,6 +599,9 @@ impl Trainer {
                 if evaluates && frames >= self.st.next_eval_frame {
                     self.write_eval()?;
                     self.st.next_eval_frame += tc.eval_every_frames;
+                }
+                if !first && self.st.step.is_multiple_of(context_every) {
+                    context = self.next_context(&mut act)?;
                 }
                 let action = if frames < tc.num_seed_frames || self.acts_randomly() {
                     self.rng.uniform_vec(self.action_dim, -1.0, 1.0)
@@ -591,7 +635,7 @@ impl Trainer {
                     self.env.step(&action, &mut obs)?
                 };
                 ret += s.reward as f64;
-                push(&mut ep, &obs, &action, s.reward, s.discount);
+                push(&mut ep, &obs, &action, s.reward, s.discount, &context);
                 self.st.step += 1;
                 let dt = fps_mark.0.elapsed().as_secs_f64();
                 if dt >= 5.0 {

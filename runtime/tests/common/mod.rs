@@ -71,6 +71,7 @@ impl Fixture {
             action: self.get("in.action").clone(),
             reward: self.get("in.reward").clone(),
             is_first: self.get("in.is_first").clone(),
+            context: None,
         }
     }
 }
