@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Fidelity fixtures for the Rust explorer plugins (plugins/explorers/{lbs,p2e,icm,rnd,apt}).
+"""Fidelity fixtures for the Rust explorer plugins (plugins/explorers/{lbs,p2e,icm,rnd,apt,diayn}).
 
-An independent PyTorch implementation of the five explorers, written from the spec
-(shared/reference/seed-code.md §7.1-7.5, quirks Q4-Q6), on tiny shapes. For each explorer it writes
+An independent PyTorch implementation of the six explorers, written from the spec
+(shared/reference/seed-code.md §7.1-7.6, quirks Q4-Q6), on tiny shapes. For each explorer it writes
 plugins/explorers/<name>/tests/fixtures/<name>.safetensors with
 
   w.<param>        initial weights in the plugin's layout (Linear weights stored (in, out))
@@ -22,7 +22,7 @@ after the sqrt): lr 3e-4, eps 1e-5, clip 100, wd 1e-6 (the world model's optimis
 Inputs are drawn in float32 and the computation runs in float64, so the fixture is the exact math
 on exactly the inputs the Rust side reads. Run with the bench venv:
 
-  .venv-bench/bin/python scripts/explorer_fixtures.py [lbs p2e icm rnd apt]
+  .venv-bench/bin/python scripts/explorer_fixtures.py [lbs p2e icm rnd apt diayn]
 """
 
 import math
@@ -418,7 +418,92 @@ def apt():
     write("apt", {"im.deter": deter, "knn": knn, "reward0": r})
 
 
-ALL = {"lbs": lbs, "p2e": p2e, "icm": icm, "rnd": rnd, "apt": apt}
+# ---- DIAYN (§7.6) --------------------------------------------------------------------------------
+
+
+def skill_mlp(draw, F, H, K):
+    """Linear(F -> H) ReLU Linear(H -> H) ReLU Linear(H -> K), orthogonal (gain 1), zero biases
+    (utils.weight_init): the DIAYN discriminator."""
+    return {
+        "fc1.weight": orthogonal(draw, F, H, 1.0),
+        "fc1.bias": torch.zeros(H, dtype=DT),
+        "fc2.weight": orthogonal(draw, H, H, 1.0),
+        "fc2.bias": torch.zeros(H, dtype=DT),
+        "fc3.weight": orthogonal(draw, H, K, 1.0),
+        "fc3.bias": torch.zeros(K, dtype=DT),
+    }
+
+
+def skill_net(w, x):
+    h = torch.relu(x @ w["fc1.weight"] + w["fc1.bias"])
+    h = torch.relu(h @ w["fc2.weight"] + w["fc2.bias"])
+    return h @ w["fc3.weight"] + w["fc3.bias"]
+
+
+def one_hot_skills(draw, shape, K):
+    idx = torch.randint(0, K, shape, generator=draw.g)
+    return torch.nn.functional.one_hot(idx, K).to(DT)
+
+
+def diayn():
+    """Discriminator q (skill_mlp); loss cross-entropy of q(feat) vs argmax(context), mean over
+    B*T; reward log_softmax(q(feat))[argmax z] - log(1/K) for every t, differentiable in feat."""
+    d = Draw(606)
+    S, D, H, K = 6, 4, 12, 5
+    F = S + D
+    B, T, N, Ti = 3, 4, 4, 5
+    p = skill_mlp(d, F, H, K)
+    feat = d.normal(B, T, F)
+    context = one_hot_skills(d, (B, T), K)
+    im_feat = d.normal(N, Ti, F)
+    # one skill per imagined start, constant along the trajectory
+    im_context = one_hot_skills(d, (N, 1), K).expand(N, Ti, K).contiguous()
+    grad_r = d.normal(N, Ti)
+
+    def reward(w, x, z):
+        lq = torch.log_softmax(skill_net(w, x), dim=-1)
+        return lq.gather(-1, z.argmax(-1, keepdim=True))[..., 0] - math.log(1.0 / K)
+
+    w = leaf(p)
+    x = im_feat.clone().requires_grad_(True)
+    r0 = reward(w, x, im_context)
+    (r0 * grad_r).sum().backward()
+    dfeat0 = x.grad.clone()
+
+    w = leaf(p)
+    opt = Adam(w)
+
+    def loss_fn():
+        logits = skill_net(w, feat).reshape(B * T, K)
+        return torch.nn.functional.cross_entropy(logits, context.reshape(B * T, K).argmax(-1))
+
+    with torch.no_grad():
+        acc1 = (skill_net(w, feat).argmax(-1) == context.argmax(-1)).to(DT).mean()
+    l1 = opt.step(loss_fn())
+    l2 = opt.step(loss_fn())
+    with torch.no_grad():
+        r2 = reward(w, im_feat, im_context)
+    write(
+        "diayn",
+        {
+            **prefixed("w.", p),
+            "in.feat": feat,
+            "in.context": context,
+            "im.feat": im_feat,
+            "im.context": im_context,
+            "reward0": r0,
+            "grad_r": grad_r,
+            "dfeat0": dfeat0,
+            "accuracy1": acc1.reshape(1),
+            "loss1": scalar(l1),
+            "loss2": scalar(l2),
+            **prefixed("w2.", w),
+            "reward2": r2,
+        },
+    )
+
+
+ALL = {"lbs": lbs, "p2e": p2e, "icm": icm, "rnd": rnd, "apt": apt, "diayn": diayn}
 
 if __name__ == "__main__":
     torch.manual_seed(0)
