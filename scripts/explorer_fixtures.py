@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Fidelity fixtures for the Rust explorer plugins (plugins/explorers/{lbs,p2e,icm,rnd,apt,diayn}).
+"""Fidelity fixtures for the Rust explorer plugins (plugins/explorers/{lbs,p2e,icm,rnd,apt,diayn,aps}).
 
-An independent PyTorch implementation of the six explorers, written from the spec
-(shared/reference/seed-code.md §7.1-7.6, quirks Q4-Q6), on tiny shapes. For each explorer it writes
+An independent PyTorch implementation of the seven explorers, written from the spec
+(shared/reference/seed-code.md §7.1-7.7, quirks Q4-Q6), on tiny shapes. For each explorer it writes
 plugins/explorers/<name>/tests/fixtures/<name>.safetensors with
 
   w.<param>        initial weights in the plugin's layout (Linear weights stored (in, out))
@@ -22,7 +22,7 @@ after the sqrt): lr 3e-4, eps 1e-5, clip 100, wd 1e-6 (the world model's optimis
 Inputs are drawn in float32 and the computation runs in float64, so the fixture is the exact math
 on exactly the inputs the Rust side reads. Run with the bench venv:
 
-  .venv-bench/bin/python scripts/explorer_fixtures.py [lbs p2e icm rnd apt diayn]
+  .venv-bench/bin/python scripts/explorer_fixtures.py [lbs p2e icm rnd apt diayn aps]
 """
 
 import math
@@ -423,7 +423,7 @@ def apt():
 
 def skill_mlp(draw, F, H, K):
     """Linear(F -> H) ReLU Linear(H -> H) ReLU Linear(H -> K), orthogonal (gain 1), zero biases
-    (utils.weight_init): the DIAYN discriminator."""
+    (utils.weight_init): the DIAYN discriminator and the APS feature net."""
     return {
         "fc1.weight": orthogonal(draw, F, H, 1.0),
         "fc1.bias": torch.zeros(H, dtype=DT),
@@ -503,7 +503,83 @@ def diayn():
     )
 
 
-ALL = {"lbs": lbs, "p2e": p2e, "icm": icm, "rnd": rnd, "apt": apt, "diayn": diayn}
+# ---- APS (§7.7) ----------------------------------------------------------------------------------
+
+
+def unit_skills(draw, shape, K):
+    z = draw.normal(*shape, K)
+    return z / z.norm(dim=-1, keepdim=True)
+
+
+def aps():
+    """phi (skill_mlp); loss -mean(context . normalize(phi(feat))); reward over all N*T imagined
+    states (detached): PBE(phi unnormalised: k 12 incl. self (Q6), distances / RMS mean (RMS
+    updated first with all N*T*k distances), max(. - 1e-4, 0), mean over k, log(1 + .)) +
+    context . phi/|phi|. Three reward calls (im, im2, then im after two steps): the running mean
+    carries over."""
+    d = Draw(707)
+    S, D, H, K, k, clip = 6, 4, 12, 5, 12, 1e-4
+    F = S + D
+    B, T, N, Ti = 3, 4, 4, 6
+    p = skill_mlp(d, F, H, K)
+    feat = d.normal(B, T, F)
+    context = unit_skills(d, (B, T), K)
+    im_feat = d.normal(N, Ti, F)
+    im_context = unit_skills(d, (N, 1), K).expand(N, Ti, K).contiguous()
+    im2_feat = d.normal(N, Ti, F, scale=2.0)
+    im2_context = unit_skills(d, (N, 1), K).expand(N, Ti, K).contiguous()
+    rms = RMS()
+
+    def reward(w, x, z):
+        with torch.no_grad():
+            rep = skill_net(w, x).reshape(N * Ti, K)
+            dist = torch.cdist(rep, rep, compute_mode="donot_use_mm_for_euclid_dist")
+            knn = dist.topk(k, dim=1, largest=False).values  # (N*Ti, k), self first
+            rms.update(knn.reshape(-1))
+            ent = torch.log1p(torch.clamp(knn / rms.mean - clip, min=0.0).mean(dim=1))
+            task = (z.reshape(N * Ti, K) * torch.nn.functional.normalize(rep, dim=-1)).sum(-1)
+        return ent.reshape(N, Ti), task.reshape(N, Ti), knn
+
+    ent0, task0, knn0 = reward(p, im_feat, im_context)
+    rms0 = torch.tensor([rms.mean, rms.var, rms.count], dtype=DT)
+    ent1, task1, _ = reward(p, im2_feat, im2_context)
+
+    w = leaf(p)
+    opt = Adam(w)
+
+    def loss_fn():
+        rep = torch.nn.functional.normalize(skill_net(w, feat), dim=-1)
+        return -(context * rep).sum(-1).mean()
+
+    l1 = opt.step(loss_fn())
+    l2 = opt.step(loss_fn())
+    ent2, task2, _ = reward(w, im_feat, im_context)
+    write(
+        "aps",
+        {
+            **prefixed("w.", p),
+            "in.feat": feat,
+            "in.context": context,
+            "im.feat": im_feat,
+            "im.context": im_context,
+            "im2.feat": im2_feat,
+            "im2.context": im2_context,
+            "knn0": knn0,
+            "entropy0": ent0,
+            "task0": task0,
+            "reward0": ent0 + task0,
+            "rms0": rms0,
+            "reward1": ent1 + task1,
+            "loss1": scalar(l1),
+            "loss2": scalar(l2),
+            **prefixed("w2.", w),
+            "reward2": ent2 + task2,
+            "rms_after": torch.tensor([rms.mean, rms.var, rms.count], dtype=DT),
+        },
+    )
+
+
+ALL = {"lbs": lbs, "p2e": p2e, "icm": icm, "rnd": rnd, "apt": apt, "diayn": diayn, "aps": aps}
 
 if __name__ == "__main__":
     torch.manual_seed(0)

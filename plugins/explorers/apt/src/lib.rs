@@ -6,11 +6,12 @@
 //! distance matrix) — are clipped, `max(d − clip, 0)` with clip 0, averaged, and
 //! `r = log(1 + mean)`. The reward is not differentiable (no VJP; the actor learns it through the
 //! critic only, as in the reference). At the reference scale that is 40,000 points × 200 dims; the
-//! distances come from blocked GEMMs with a running top-k per row ([`knn`]), never the 40k × 40k
-//! matrix.
+//! distances come from blocked GEMMs with a running top-k per row ([`knn`], in
+//! reverie-explorer-common since APS shares it), never the 40k × 40k matrix.
 
-pub mod knn;
+pub use reverie_explorer_common::knn;
 
+use reverie_explorer_common::pbe::Pbe;
 use reverie_explorer_common::{check_out, parse_config, seq_input};
 use reverie_sdk::author::{Inputs, OutTensor};
 use reverie_sdk::{Explorer, Meta, PluginError, PluginResult, RvExplorerDims};
@@ -78,20 +79,13 @@ impl Apt {
                  included); pass at least {k} states or lower `knn_k`"
             )));
         }
-        let dist = knn::knn_distances(x, n, self.deter_dim, k);
-        let clip = self.cfg.knn_clip;
-        Ok(dist
-            .chunks_exact(k)
-            .map(|ds| {
-                let c = |d: f32| (d as f64 - clip).max(0.0);
-                let v = if self.cfg.knn_avg {
-                    ds.iter().map(|&d| c(d)).sum::<f64>() / k as f64
-                } else {
-                    c(ds[k - 1])
-                };
-                v.ln_1p() as f32
-            })
-            .collect())
+        let pbe = Pbe {
+            k,
+            clip: self.cfg.knn_clip,
+            avg: self.cfg.knn_avg,
+        };
+        // knn_rms is false for APT: no running-mean division.
+        Ok(pbe.rewards(x, n, self.deter_dim, None))
     }
 }
 

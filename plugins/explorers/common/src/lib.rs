@@ -1,5 +1,6 @@
 //! Plumbing shared by reverie's Rust explorer plugins (see README.md): TOML configs, input checks,
-//! versioned state blobs, orthogonal initialisation, a parameter store with its optimiser.
+//! versioned state blobs, orthogonal initialisation, a parameter store with its optimiser, and the
+//! k-NN particle-based entropy of APT and APS ([`knn`], [`pbe`]).
 
 use std::collections::HashMap;
 
@@ -9,6 +10,9 @@ use reverie_nn::{Adam, AdamConfig, ParamStore, Rng};
 use reverie_sdk::author::{Inputs, OutTensor};
 use reverie_sdk::{PluginError, PluginResult};
 use serde::de::DeserializeOwned;
+
+pub mod knn;
+pub mod pbe;
 
 pub use candle_core;
 pub use reverie_nn;
