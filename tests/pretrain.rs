@@ -342,6 +342,8 @@ const SHIPPED: &[(&str, &str)] = &[
         "mlp_layers = 2\nmlp_units = 32\nhead_units = [32]\nrep_dim = 8",
     ),
     ("apt", ""),
+    ("diayn", "hidden = 32"),
+    ("aps", "hidden = 32"),
 ];
 
 #[test]
@@ -364,6 +366,24 @@ fn every_shipped_explorer_pretrains_end_to_end_at_the_tiny_preset() {
         let actor1 = t.agent.actor_opt.vars()[0].1.as_tensor().copy().unwrap();
         let moved = (actor1 - actor0).unwrap().abs().unwrap().sum_all().unwrap();
         let moved = moved.to_scalar::<f32>().unwrap();
+        // Skill explorers set the behaviour heads' context: the actor sees [features, skill].
+        let k = t.cfg.agent.behavior.context_dim;
+        let want = match *name {
+            "diayn" => 50,
+            "aps" => 5,
+            _ => 0,
+        };
+        assert_eq!(k, want, "{name}");
+        // APS's critic predicts successor features: one output per skill dimension.
+        let outputs = t.agent.critic_opt.vars().last().unwrap().1.dims()[0];
+        assert_eq!(
+            outputs,
+            if *name == "aps" { 5 } else { 1 },
+            "{name}: critic outputs"
+        );
+        let feat = t.agent.wm.feat_dim();
+        let first = &t.agent.actor_opt.vars()[0];
+        assert_eq!(first.1.dims()[0], feat + k, "{name}: {} input", first.0);
         if *name == "random" {
             // World model only: the actor never trains and acts uniformly.
             assert_eq!(t.agent.updates, 0, "random: actor-critic updates ran");

@@ -1,8 +1,9 @@
 //! # reverie
 //!
 //! The core runtime: it loads explorers, planners and environments as C-ABI plugins
-//! ([`plugin`]), and (in later modules) trains a DreamerV2 world model with them and serves it
-//! through a step API. The runtime never links MuJoCo or any explorer/planner code.
+//! ([`plugin`]) and trains a DreamerV2 world model ([`model`], [`behavior`], [`train`]): on an
+//! env's reward, or reward-free with an explorer ([`train::explore`]). The runtime never links
+//! MuJoCo or any explorer/planner code.
 
 pub mod behavior;
 pub mod checkpoint;

@@ -107,6 +107,36 @@ impl ParamStore {
         Ok(())
     }
 
+    /// Overwrites the parameters under any of `modules` (name prefixes such as `encoder.`) from
+    /// `tensors`, each of which must be present with the right shape; the others keep their
+    /// values. Returns how many were loaded.
+    pub fn load_modules(
+        &self,
+        tensors: &HashMap<String, Tensor>,
+        modules: &[&str],
+    ) -> Result<usize> {
+        let mut n = 0;
+        for (name, var) in &self.vars {
+            if !modules.iter().any(|m| name.starts_with(m)) {
+                continue;
+            }
+            let t = tensors
+                .get(name)
+                .ok_or_else(|| candle_core::Error::Msg(format!("missing tensor {name}")))?;
+            if t.dims() != var.dims() || t.dtype() != DType::F32 {
+                candle_core::bail!(
+                    "tensor {name}: {:?} {:?} in file, f32 {:?} expected",
+                    t.dtype(),
+                    t.dims(),
+                    var.dims()
+                );
+            }
+            var.set(t)?;
+            n += 1;
+        }
+        Ok(n)
+    }
+
     /// Copies every parameter under `src` onto the same-named parameter under `dst`
     /// (e.g. critic -> slow critic).
     pub fn copy_prefix(&self, src: &str, dst: &str) -> Result<()> {

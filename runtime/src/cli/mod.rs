@@ -31,6 +31,8 @@ enum Command {
     Train(train::TrainArgs),
     /// Pre-train a world model and actor without rewards, with an explorer plugin.
     Pretrain(train::PretrainArgs),
+    /// Fine-tune on a task from a pre-training snapshot (or from scratch).
+    Finetune(train::FinetuneArgs),
     /// Draw a run's learning curves to PNG.
     Plot(train::PlotArgs),
 }
@@ -52,6 +54,7 @@ pub fn main() -> ExitCode {
         Command::Env(c) => env::run(&cli, c),
         Command::Train(a) => train::run(&cli, a),
         Command::Pretrain(a) => train::pretrain(&cli, a),
+        Command::Finetune(a) => train::finetune(&cli, a),
         Command::Plot(a) => train::plot(a),
     };
     match result {

@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use super::Cli;
-use crate::train::config::ExploreConfig;
+use crate::train::config::{ExploreConfig, FinetuneConfig};
 use crate::train::metrics::read_series;
 use crate::train::report::{plot_panels, smooth, Series};
 use crate::train::{Config, RunOptions, Trainer};
@@ -62,6 +62,25 @@ pub(super) struct PretrainArgs {
     common: TrainArgs,
 }
 
+#[derive(Args, Debug)]
+pub(super) struct FinetuneArgs {
+    /// A pre-training snapshot folder (<run>/snapshots/<frames>, or a checkpoint folder
+    /// <run>/ckpt/<frames>); its config gives the model. Absent: from scratch (the preset's).
+    #[arg(long, value_name = "DIR")]
+    from: Option<PathBuf>,
+    /// The task: a URLB task (walker_run, quadruped_jump, ...); --env names any other env.
+    #[arg(long)]
+    task: Option<String>,
+    /// Start the actor fresh instead of copying the snapshot's.
+    #[arg(long)]
+    no_init_actor: bool,
+    /// Copy the snapshot's critic and slow critic too.
+    #[arg(long)]
+    init_critic: bool,
+    #[command(flatten)]
+    common: TrainArgs,
+}
+
 /// The reference's pre-training env of each domain (its primal task).
 fn domain_env(domain: &str) -> Result<&'static str> {
     Ok(match domain {
@@ -113,30 +132,7 @@ fn apply_flags(cfg: Config, a: &TrainArgs) -> Result<Config> {
 
 /// The lines in which two configs' TOML forms differ, as `- old` / `+ new` pairs.
 fn config_diff(old: &Config, new: &Config) -> Result<Vec<String>> {
-    let flat = |c: &Config| -> Result<Vec<String>> {
-        let mut out = Vec::new();
-        let mut section = String::new();
-        for line in toml::to_string(c)?.lines() {
-            if line.starts_with('[') {
-                section = line.trim_matches(['[', ']']).to_string() + ".";
-            } else if !line.trim().is_empty() {
-                out.push(format!("{section}{line}"));
-            }
-        }
-        Ok(out)
-    };
-    let (a, b) = (flat(old)?, flat(new)?);
-    let mut diff: Vec<String> = a
-        .iter()
-        .filter(|l| !b.contains(l))
-        .map(|l| format!("- {l}"))
-        .collect();
-    diff.extend(
-        b.iter()
-            .filter(|l| !a.contains(l))
-            .map(|l| format!("+ {l}")),
-    );
-    Ok(diff)
+    crate::train::config::diff(old, new)
 }
 
 fn base_config(a: &TrainArgs, default_preset: &str) -> Result<Config> {
@@ -160,6 +156,9 @@ pub(super) fn run(cli: &Cli, a: &TrainArgs) -> Result<()> {
     let cfg = apply_flags(base_config(a, "tiny")?, a)?;
     if cfg.explore.is_some() {
         bail!("the config has an [explore] section: run it with `reverie pretrain`");
+    }
+    if cfg.finetune.is_some() {
+        bail!("the config has a [finetune] section: run it with `reverie finetune`");
     }
     let dir = a
         .run
@@ -201,6 +200,63 @@ pub(super) fn pretrain(cli: &Cli, p: &PretrainArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| default_dir(&format!("pretrain-{short}"), &cfg));
     execute(cli, a, cfg, dir, "pre-training")
+}
+
+pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
+    let a = &f.common;
+    let snapshot: Option<Config> = match &f.from {
+        Some(dir) => {
+            let md = crate::checkpoint::read_metadata(&dir.join(crate::checkpoint::AGENT_FILE))
+                .with_context(|| format!("reading the snapshot {}", dir.display()))?;
+            Some(serde_json::from_str(
+                md.get("config").context("the snapshot has no config")?,
+            )?)
+        }
+        None => None,
+    };
+    // The snapshot's config builds the same model; the protocol below replaces its run.
+    let mut cfg = match &snapshot {
+        Some(c) => c.clone(),
+        None => base_config(a, "cpu")?,
+    };
+    if let Some(task) = &f.task {
+        cfg.env.id = format!("dmc:{task}");
+    }
+    cfg.explore = None;
+    cfg.finetune = Some(FinetuneConfig {
+        from: f
+            .from
+            .as_ref()
+            .map_or(String::new(), |p| p.display().to_string()),
+        init_actor: !f.no_init_actor,
+        init_critic: f.init_critic,
+    });
+    // The reference's fine-tuning protocol (seed-code §1.4, §4.2): 100k frames, the actor
+    // collects the first 4k without updates, an update per 10 frames, 10 eval episodes every
+    // 10k; reward head on the features' gradient (grad_heads [decoder, reward]), reward
+    // normaliser off, entropy scale 1e-4.
+    let t = &mut cfg.train;
+    (t.num_train_frames, t.num_seed_frames, t.train_every_frames) = (100_000, 4000, 10);
+    (t.eval_every_frames, t.num_eval_episodes) = (10_000, 10);
+    cfg.agent.model.reward_grad = true;
+    cfg.agent.behavior.reward_norm.momentum = 1.0;
+    cfg.agent.behavior.actor_ent = 1e-4;
+    let cfg = apply_flags(cfg, a)?;
+    if let Some(snap) = &snapshot {
+        // Before the env is built from a config of another domain.
+        let (theirs, ours) = (snap.domain()?, cfg.domain()?);
+        if theirs != ours {
+            bail!(
+                "the snapshot was pre-trained on the {theirs} domain and cannot be fine-tuned on a \
+                 {ours} task; choose a {theirs} task or a {ours} snapshot"
+            );
+        }
+    }
+    let dir = a
+        .run
+        .clone()
+        .unwrap_or_else(|| default_dir("finetune", &cfg));
+    execute(cli, a, cfg, dir, "fine-tuning")
 }
 
 /// Starts or resumes the run in `dir` and trains it to its frames.
@@ -303,15 +359,24 @@ fn apply_overrides(cfg: Config, sets: &[String]) -> Result<Config> {
 
 #[derive(Args, Debug)]
 pub(super) struct PlotArgs {
-    /// Run folder with metrics.jsonl.
-    run: PathBuf,
-    /// Output PNG (default <run>/curves.png).
+    /// Run folder with metrics.jsonl; several: one panel per run of --key (e.g. the intrinsic
+    /// reward of each explorer's pre-training).
+    #[arg(required = true, num_args = 1..)]
+    runs: Vec<PathBuf>,
+    /// Output PNG (default <run>/curves.png; required for several runs).
     #[arg(short, long)]
     out: Option<PathBuf>,
+    /// The update metric compared across several runs.
+    #[arg(long, default_value = "imag_reward_raw")]
+    key: String,
 }
 
 pub(super) fn plot(a: &PlotArgs) -> Result<()> {
-    let m = a.run.join("metrics.jsonl");
+    if a.runs.len() > 1 {
+        return plot_compare(a);
+    }
+    let run = &a.runs[0];
+    let m = run.join("metrics.jsonl");
     let ep = read_series(&m, "episode", "frame", "return")?;
     let ev = read_series(&m, "eval", "frame", "return")?;
     // A pre-training run reads no env reward: its first panel is the explorer's reward.
@@ -371,12 +436,39 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
         let keys: Vec<&str> = own.iter().map(String::as_str).collect();
         panels.push(("explorer".into(), train(&keys)?));
     }
-    let out = a.out.clone().unwrap_or_else(|| a.run.join("curves.png"));
-    let title = a
-        .run
+    let out = a.out.clone().unwrap_or_else(|| run.join("curves.png"));
+    let title = run
         .file_name()
         .map_or("run".into(), |s| s.to_string_lossy().to_string());
     plot_panels(&out, &title, &panels)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// One panel per run: `--key` of its update records against frames.
+fn plot_compare(a: &PlotArgs) -> Result<()> {
+    let out = a
+        .out
+        .clone()
+        .context("several runs need --out for the comparison PNG")?;
+    let mut panels = Vec::new();
+    for run in &a.runs {
+        let name = run
+            .file_name()
+            .map_or("run".into(), |s| s.to_string_lossy().to_string());
+        let points = read_series(&run.join("metrics.jsonl"), "train", "frame", &a.key)?;
+        if points.is_empty() {
+            bail!("{} has no `{}` in its update records", run.display(), a.key);
+        }
+        panels.push((
+            name.clone(),
+            vec![Series {
+                label: format!("{name}: {}", a.key),
+                points,
+            }],
+        ));
+    }
+    plot_panels(&out, &a.key, &panels)?;
     println!("wrote {}", out.display());
     Ok(())
 }

@@ -122,6 +122,29 @@ impl Default for ExploreConfig {
     }
 }
 
+/// Fine-tuning on a task, from a pre-training snapshot or from scratch (seed-code §4.2, §9): no
+/// random seed phase (the actor collects the first `num_seed_frames`, without updates).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FinetuneConfig {
+    /// Snapshot (or checkpoint) folder to start from; empty: from scratch.
+    pub from: String,
+    /// Copy the actor from the snapshot (the reference's default).
+    pub init_actor: bool,
+    /// Copy the critic and the slow critic too.
+    pub init_critic: bool,
+}
+
+impl Default for FinetuneConfig {
+    fn default() -> Self {
+        FinetuneConfig {
+            from: String::new(),
+            init_actor: true,
+            init_critic: false,
+        }
+    }
+}
+
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
@@ -131,6 +154,8 @@ pub struct Config {
     pub env: EnvConfig,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub explore: Option<ExploreConfig>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finetune: Option<FinetuneConfig>,
 }
 
 /// The presets shipped in `configs/`.
@@ -179,6 +204,50 @@ impl Config {
             .entry("seed")
             .or_insert(toml::Value::Integer(self.train.seed as i64));
         Ok((id, toml::to_string(&table)?))
+    }
+}
+
+/// The lines in which two values' TOML forms differ, as `- key = old` / `+ key = new`, keys
+/// dotted from the top (`train.seed`).
+pub fn diff<T: Serialize>(old: &T, new: &T) -> Result<Vec<String>> {
+    let flat = |c: &T| -> Result<Vec<String>> {
+        let mut out = Vec::new();
+        let mut section = String::new();
+        for line in toml::to_string(c)?.lines() {
+            if line.starts_with('[') {
+                section = line.trim_matches(['[', ']']).to_string() + ".";
+            } else if !line.trim().is_empty() {
+                out.push(format!("{section}{line}"));
+            }
+        }
+        Ok(out)
+    };
+    let (a, b) = (flat(old)?, flat(new)?);
+    let mut d: Vec<String> = a
+        .iter()
+        .filter(|l| !b.contains(l))
+        .map(|l| format!("- {l}"))
+        .collect();
+    d.extend(
+        b.iter()
+            .filter(|l| !a.contains(l))
+            .map(|l| format!("+ {l}")),
+    );
+    Ok(d)
+}
+
+impl Config {
+    /// The domain whose frames the agent sees: a DMC task's prefix (`walker` for
+    /// `walker_stand`), else the env's id. Snapshots move between tasks of one domain only.
+    pub fn domain(&self) -> Result<String> {
+        let (id, cfg) = self.env_plugin()?;
+        let table: toml::Table = toml::from_str(&cfg)?;
+        Ok(match table.get("task").and_then(|t| t.as_str()) {
+            Some(task) if id == "org.reverie.env.dmc" => {
+                task.split('_').next().unwrap_or(task).to_string()
+            }
+            _ => id,
+        })
     }
 }
 

@@ -387,6 +387,18 @@ impl Dreamer {
         Ok(())
     }
 
+    /// Initialises `modules` (parameter-name prefixes) from another agent's parameters, as
+    /// fine-tuning starts from a snapshot; optimisers and counters stay fresh.
+    pub fn init_from(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        modules: &[&str],
+    ) -> Result<usize> {
+        let n = self.store.load_modules(tensors, modules)?;
+        self.weights_changed();
+        Ok(n)
+    }
+
     /// The optimisers' moments (`opt.<group>.*`) and the counters: what resume needs besides
     /// the parameters.
     pub fn training_state(&self) -> Result<(Vec<(String, Tensor)>, LearnerCounters)> {

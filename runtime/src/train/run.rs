@@ -45,6 +45,9 @@ pub enum Phase {
     /// Reward-free: the explorer's reward (relabelled replay or imagined states); with
     /// `RV_CAP_RANDOM_ACTIONS` uniform actions and only the world model learns.
     Pretrain(Box<ExplorerHost>),
+    /// On the env's reward from a snapshot (or from scratch): the actor, copied or fresh, acts
+    /// from the first frame; updates start after the seed frames (no random seed phase).
+    Finetune,
 }
 
 /// Counters and RNG states: everything besides tensors that resume needs.
@@ -125,6 +128,85 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
     })
 }
 
+/// Copies a snapshot's encoder, RSSM and decoder (and its actor, critics as `f` says) into a
+/// fine-tuning learner (seed-code §9), after checking that the snapshot fits: the same domain,
+/// observation and action size, and world-model shape. The reward head, optimisers and replay
+/// stay fresh.
+fn init_from_snapshot(
+    agent: &mut Dreamer,
+    cfg: &Config,
+    space: &ObsSpace,
+    action_dim: usize,
+    f: &super::config::FinetuneConfig,
+) -> Result<()> {
+    let dir = Path::new(&f.from);
+    let file = dir.join(checkpoint::AGENT_FILE);
+    let md = checkpoint::read_metadata(&file)
+        .with_context(|| format!("reading the snapshot {}", dir.display()))?;
+    let snap: Config = serde_json::from_str(md.get("config").context("snapshot has no config")?)?;
+    let name = dir.display();
+    let (theirs, ours) = (snap.domain()?, cfg.domain()?);
+    if theirs != ours {
+        bail!(
+            "snapshot {name} was pre-trained on the {theirs} domain and cannot be fine-tuned on a \
+             {ours} task; choose a {theirs} task or a {ours} snapshot"
+        );
+    }
+    let snap_space: ObsSpace =
+        serde_json::from_str(md.get("obs_space").context("snapshot has no obs_space")?)?;
+    if snap_space != *space {
+        bail!(
+            "snapshot {name} observes {snap_space:?}, this run {space:?}: set env.obs and the \
+             frame size as the snapshot's"
+        );
+    }
+    let snap_actions: usize = md
+        .get("action_dim")
+        .context("snapshot has no action_dim")?
+        .parse()?;
+    if snap_actions != action_dim {
+        bail!("snapshot {name} acts with {snap_actions} actions, this env takes {action_dim}");
+    }
+    // The copied modules' shapes (the reward head is fresh; losses and optimiser may change).
+    let shape = |m: &crate::model::ModelConfig| {
+        let mut t = toml::Table::new();
+        t.insert("encoder".into(), toml::Value::try_from(&m.encoder)?);
+        t.insert("decoder".into(), toml::Value::try_from(&m.decoder)?);
+        t.insert("rssm".into(), toml::Value::try_from(&m.rssm)?);
+        let mut model = toml::Table::new();
+        model.insert("model".into(), toml::Value::Table(t));
+        let mut top = toml::Table::new();
+        top.insert("agent".into(), toml::Value::Table(model));
+        Ok::<_, anyhow::Error>(top)
+    };
+    let diff = super::config::diff(&shape(&snap.agent.model)?, &shape(&cfg.agent.model)?)?;
+    if !diff.is_empty() {
+        bail!(
+            "snapshot {name} has another world model (snapshot - / this run +):\n  {}",
+            diff.join("\n  ")
+        );
+    }
+    if snap.agent.behavior.context_dim > 0 {
+        bail!(
+            "snapshot {name} is a skill agent's (context_dim {}); fine-tuning skill agents \
+             (DIAYN, APS) needs skill selection, which is not built yet",
+            snap.agent.behavior.context_dim
+        );
+    }
+    let loaded = checkpoint::load(&file)?;
+    let mut modules = vec!["encoder.", "rssm.", "decoder."];
+    if f.init_actor {
+        modules.push("actor.");
+    }
+    if f.init_critic {
+        modules.extend(["critic.", "critic_slow."]);
+    }
+    agent
+        .init_from(&loaded.tensors, &modules)
+        .with_context(|| format!("copying {modules:?} from snapshot {name}"))?;
+    Ok(())
+}
+
 /// Observed steps before the open-loop prediction starts (Dreamer's report uses 5).
 pub const OPEN_LOOP_CONTEXT: usize = 5;
 const REPLAY: &str = "replay";
@@ -147,9 +229,19 @@ impl Trainer {
         let mut rng = Rng::new(cfg.train.seed);
         let rng_start = rng.state();
         let mut agent = Dreamer::new(&cfg.agent, &space, action_dim, &mut rng, &dev)?;
-        let phase = match &cfg.explore {
-            None => Phase::Supervised,
-            Some(e) => {
+        let phase = match (&cfg.explore, &cfg.finetune) {
+            (Some(_), Some(_)) => {
+                bail!("a config has [explore] (pre-training) or [finetune], not both")
+            }
+            (None, Some(f)) => {
+                // A resumed run's weights come from its own checkpoint instead.
+                if !f.from.is_empty() && !Self::has_checkpoint(&dir) {
+                    init_from_snapshot(&mut agent, &cfg, &space, action_dim, f)?;
+                }
+                Phase::Finetune
+            }
+            (None, None) => Phase::Supervised,
+            (Some(e), None) => {
                 let desc = explore::resolve(&registry, &e.id)?;
                 let seed = cfg.train.seed ^ 0xE8_9105E5;
                 let host = ExplorerHost::new(desc, &e.config, &agent.wm, seed)
@@ -424,7 +516,7 @@ impl Trainer {
         let mut batch = batch_tensors(&raw, &self.space, self.action_dim, &self.dev)?;
         let mut extra = Vec::new();
         let mut explorer = match &mut self.phase {
-            Phase::Supervised => None,
+            Phase::Supervised | Phase::Finetune => None,
             Phase::Pretrain(x) => Some(x.as_mut()),
         };
         let relabels = explorer.as_ref().is_some_and(|x| x.relabels());
@@ -603,7 +695,8 @@ impl Trainer {
                 if !first && self.st.step.is_multiple_of(context_every) {
                     context = self.next_context(&mut act)?;
                 }
-                let action = if frames < tc.num_seed_frames || self.acts_randomly() {
+                let seeding = frames < tc.num_seed_frames && !matches!(self.phase, Phase::Finetune);
+                let action = if seeding || self.acts_randomly() {
                     self.rng.uniform_vec(self.action_dim, -1.0, 1.0)
                 } else {
                     let o = obs_tensor(&obs, &self.space, &self.dev)?;

@@ -1,0 +1,219 @@
+//! Fine-tuning from a pre-training snapshot, as a researcher runs it: `reverie pretrain` writes a
+//! snapshot, `reverie finetune --from` copies its encoder, RSSM, decoder and actor into a fresh
+//! learner (a fresh reward head, optimisers and replay) and trains on the task's reward with no
+//! random seed phase; snapshots that do not fit are refused before anything starts.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::Device;
+use reverie::plugin::Registry;
+use reverie::train::config::FinetuneConfig;
+use reverie::train::metrics::read_series;
+use reverie::train::{Config, RunOptions, Trainer};
+use reverie_tests::build_dir;
+
+/// Settings that keep a tiny run fast in a debug build.
+const SMALL: &[&str] = &[
+    "--quiet",
+    "--set",
+    "train.num_seed_frames=400",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.batch_length=16",
+    "--set",
+    "replay.minlen=16",
+    "--set",
+    "agent.behavior.imag_horizon=5",
+    "--set",
+    "train.log_every_updates=5",
+];
+
+fn reverie(args: &[&str]) -> (bool, String) {
+    let out = Command::new(build_dir().join("reverie"))
+        .args(args)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("run reverie");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// An LBS pre-training run of 800 frames on the point mass (updates from 400) with a snapshot
+/// at 600.
+fn snapshot(root: &Path) -> PathBuf {
+    let run = root.join("pre");
+    let mut args = vec![
+        "pretrain",
+        "--explorer",
+        "lbs",
+        "--preset",
+        "tiny",
+        "--env",
+        "pointmass",
+        "--frames",
+        "800",
+        "--run",
+        run.to_str().unwrap(),
+        "--set",
+        "explore.snapshots=[600]",
+        "--set",
+        "explore.config=\"layers = 2\\nunits = 32\"",
+    ];
+    args.extend(SMALL);
+    let (ok, err) = reverie(&args);
+    assert!(ok, "{err}");
+    let snaps: Vec<_> = std::fs::read_dir(run.join("snapshots"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(snaps.len(), 1);
+    snaps[0].clone()
+}
+
+fn finetune(snap: Option<&Path>, run: &Path, extra: &[&str]) -> (bool, String) {
+    let mut args = vec![
+        "finetune",
+        "--frames",
+        "1200",
+        "--run",
+        run.to_str().unwrap(),
+    ];
+    if !extra.contains(&"--env") {
+        args.extend(["--env", "pointmass"]);
+    }
+    if let Some(s) = snap {
+        args.extend(["--from", s.to_str().unwrap()]);
+    } else {
+        args.extend(["--preset", "tiny"]);
+    }
+    args.extend([
+        "--set",
+        "train.eval_every_frames=600",
+        "--set",
+        "train.num_eval_episodes=2",
+    ]);
+    args.extend(SMALL);
+    args.extend(extra);
+    reverie(&args)
+}
+
+fn tensors(p: &Path) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(p, &Device::Cpu).unwrap()
+}
+
+fn same(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
+    let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+    a == b
+}
+
+#[test]
+fn finetuning_copies_the_snapshot_and_trains_on_the_task() {
+    let root = tempfile::tempdir().unwrap();
+    let snap = snapshot(root.path());
+    let snap_w = tensors(&snap.join("agent.safetensors"));
+
+    // What the learner starts from: the snapshot's encoder, RSSM, decoder and actor; a fresh
+    // reward head and critic.
+    let md = reverie::checkpoint::read_metadata(&snap.join("agent.safetensors")).unwrap();
+    let mut cfg: Config = serde_json::from_str(&md["config"]).unwrap();
+    cfg.explore = None;
+    cfg.finetune = Some(FinetuneConfig {
+        from: snap.display().to_string(),
+        ..Default::default()
+    });
+    let opts = RunOptions {
+        dir: root.path().join("inproc"),
+        progress: false,
+    };
+    let t = Trainer::new(cfg, Registry::discover(vec![build_dir()]).unwrap(), &opts).unwrap();
+    let start: std::collections::HashMap<_, _> =
+        t.agent.parameters().unwrap().into_iter().collect();
+    for (name, w) in &start {
+        let copied = ["encoder.", "rssm.", "decoder.", "actor."]
+            .iter()
+            .any(|m| name.starts_with(m));
+        assert_eq!(same(w, &snap_w[name]), copied, "{name}: copied = {copied}");
+    }
+
+    // Through the command: it runs to the end with evaluations and no update in the first
+    // 400 frames, which the copied actor collected.
+    let run = root.path().join("ft");
+    let (ok, err) = finetune(Some(&snap), &run, &[]);
+    assert!(ok, "{err}");
+    let m = run.join("metrics.jsonl");
+    let eval = read_series(&m, "eval", "frame", "return").unwrap();
+    assert!(
+        eval.len() >= 2 && eval.iter().all(|p| p.1.is_finite()),
+        "{eval:?}"
+    );
+    assert!(
+        eval.last().unwrap().0 >= 1200.0,
+        "a final evaluation at the end: {eval:?}"
+    );
+    let updates = read_series(&m, "train", "frame", "model_loss").unwrap();
+    assert!(updates.len() >= 4 && updates[0].0 >= 400.0, "{updates:?}");
+    // No random seed phase: the first episode's actions are not the supervised run's
+    // uniform draws from the same seed.
+    let sup = root.path().join("sup");
+    let (ok, err) = reverie(&[
+        "train",
+        "--preset",
+        "tiny",
+        "--env",
+        "pointmass",
+        "--frames",
+        "200",
+        "--run",
+        sup.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let first_episode = |d: &Path| std::fs::read(d.join("replay/ep_00000000.bin")).unwrap();
+    assert_ne!(first_episode(&run), first_episode(&sup));
+
+    // From scratch (the paper's Dreamer@100k protocol) runs too.
+    let (ok, err) = finetune(None, &root.path().join("scratch"), &[]);
+    assert!(ok, "{err}");
+}
+
+#[test]
+fn snapshots_that_do_not_fit_are_refused_before_anything_starts() {
+    let root = tempfile::tempdir().unwrap();
+    let snap = snapshot(root.path());
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &["--set", "agent.model.rssm.deter=32"],
+            "agent.model.rssm.deter = 32",
+        ),
+        (
+            &[
+                "--obs",
+                "pixels",
+                "--set",
+                "env.config=\"image_size = 64\\nstate = false\\naction_repeat = 2\\nmax_steps = 100\"",
+            ],
+            "observes",
+        ),
+        (&["--env", "dmc:walker_run"], "pre-trained on the"),
+    ];
+    for (i, (extra, want)) in cases.iter().enumerate() {
+        let run = root.path().join(format!("bad{i}"));
+        let (ok, err) = finetune(Some(&snap), &run, extra);
+        assert!(!ok && err.contains(want), "{extra:?}: {err}");
+        assert!(
+            !run.join("ckpt").exists() && !run.join("replay/ep_00000000.bin").exists(),
+            "{extra:?}: the refused run wrote data"
+        );
+    }
+    let (ok, err) = finetune(
+        Some(&root.path().join("nothing")),
+        &root.path().join("x"),
+        &[],
+    );
+    assert!(!ok && err.contains("reading the snapshot"), "{err}");
+}
