@@ -90,9 +90,6 @@ impl Episode {
         self.discount.push(discount);
         self.context.extend_from_slice(context);
     }
-    pub fn clear(&mut self) {
-        *self = Episode::default();
-    }
 }
 
 #[derive(Clone, Debug)]

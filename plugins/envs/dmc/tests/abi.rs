@@ -342,14 +342,8 @@ fn several_pixel_envs_in_one_process() {
         // Same config and seed: same frames, whatever the other renderers did in between.
         assert_eq!(pa, pc, "step {t}");
     }
-    let distinct = |px: &[u8]| {
-        px.chunks(3)
-            .map(|p| [p[0], p[1], p[2]])
-            .collect::<std::collections::HashSet<_>>()
-            .len()
-    };
-    assert!(distinct(&pa) > 50, "walker frame looks flat");
-    assert!(distinct(&pb) > 50, "quadruped frame looks flat");
+    assert!(distinct_colours(&pa) > 50, "walker frame looks flat");
+    assert!(distinct_colours(&pb) > 50, "quadruped frame looks flat");
 }
 
 #[test]
@@ -396,6 +390,19 @@ fn pixel_envs_on_several_threads() {
         handles.into_iter().map(|h| h.join().unwrap()).collect()
     });
     assert!(frames.iter().all(|f| f == &frames[0]));
+    // Equal frames prove nothing if they are all blank.
+    assert!(
+        distinct_colours(&frames[0]) > 20,
+        "quadruped frame looks flat"
+    );
+}
+
+/// Colours in an RGB frame (a rendered scene has many; a failed render one or two).
+fn distinct_colours(px: &[u8]) -> usize {
+    px.chunks(3)
+        .map(|p| [p[0], p[1], p[2]])
+        .collect::<std::collections::HashSet<_>>()
+        .len()
 }
 
 #[cfg(feature = "render")]
