@@ -1,0 +1,13 @@
+//! The shared core of reverie's sampling MPC planners (see README.md): the seed-code §10
+//! iteration ([`Cem`]), its TOML config ([`CemConfig`]), the planner's seeded RNG ([`Rng`]) and
+//! state blob, and a harness that drives a planner plugin through its C vtable with a quadratic
+//! toy model ([`testing`]). An `rlib` only: each plugin crate carries its own descriptor.
+
+mod cem;
+mod config;
+mod rng;
+pub mod testing;
+
+pub use cem::{Cem, PlanModel, Trace};
+pub use config::CemConfig;
+pub use rng::{Noise, Rng};
