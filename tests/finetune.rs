@@ -217,3 +217,78 @@ fn snapshots_that_do_not_fit_are_refused_before_anything_starts() {
     );
     assert!(!ok && err.contains("reading the snapshot"), "{err}");
 }
+
+#[test]
+fn each_planner_acts_from_mpc_frames_and_in_evaluation() {
+    let root = tempfile::tempdir().unwrap();
+    let snap = snapshot(root.path());
+    for (planner, config) in [
+        ("dyna_mpc", "iterations = 2\\nsamples = 16\\nelites = 4"),
+        (
+            "mppi",
+            "iterations = 2\\nsamples = 16\\nelites = 4\\nhorizon = 3",
+        ),
+        ("actor", ""),
+    ] {
+        let run = root.path().join(planner);
+        let config = format!("finetune.planner_config=\"{config}\"");
+        let (ok, err) = finetune(
+            Some(&snap),
+            &run,
+            &[
+                "--planner",
+                planner,
+                "--set",
+                &config,
+                "--set",
+                "finetune.mpc_from_frames=600",
+            ],
+        );
+        assert!(ok, "{planner}: {err}");
+        let eval = read_series(&run.join("metrics.jsonl"), "eval", "frame", "return").unwrap();
+        assert!(
+            eval.len() >= 2 && eval.iter().all(|p| p.1.is_finite()),
+            "{planner}: {eval:?}"
+        );
+        let resolved = std::fs::read_to_string(run.join("config.resolved.toml")).unwrap();
+        let value = planner != "mppi";
+        assert!(
+            resolved.contains(&format!("planner_value = {value}")),
+            "{planner}: {resolved}"
+        );
+    }
+    // The planner really acts: one that plans NaN stops the run, named.
+    let plugins = root.path().join("plugins");
+    std::fs::create_dir_all(&plugins).unwrap();
+    std::fs::copy(
+        reverie_tests::built_library("reverie_test_faulty"),
+        plugins.join("libfaulty.so"),
+    )
+    .unwrap();
+    std::fs::write(
+        plugins.join("libfaulty.plugin.toml"),
+        "abi_version = 1\n[[plugins]]\nid = \"org.reverie.test.panicky\"\nkind = \"explorer\"\n\
+         version = \"0.0.1\"\n[[plugins]]\nid = \"org.reverie.test.nan\"\nkind = \"explorer\"\n\
+         version = \"0.0.1\"\n[[plugins]]\nid = \"org.reverie.test.nan_planner\"\n\
+         kind = \"planner\"\nversion = \"0.0.1\"\n",
+    )
+    .unwrap();
+    let (ok, err) = finetune(
+        Some(&snap),
+        &root.path().join("nan"),
+        &[
+            "--planner",
+            "org.reverie.test.nan_planner",
+            "--plugin-path",
+            plugins.to_str().unwrap(),
+        ],
+    );
+    assert!(!ok && err.contains("org.reverie.test.nan_planner"), "{err}");
+    // An unknown planner is named before anything runs.
+    let (ok, err) = finetune(
+        Some(&snap),
+        &root.path().join("none"),
+        &["--planner", "nope"],
+    );
+    assert!(!ok && err.contains("org.reverie.planner.nope"), "{err}");
+}

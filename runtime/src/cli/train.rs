@@ -77,6 +77,10 @@ pub(super) struct FinetuneArgs {
     /// Copy the snapshot's critic and slow critic too.
     #[arg(long)]
     init_critic: bool,
+    /// Act with a planner plugin from 5k frames on and in evaluation: dyna_mpc (the paper's
+    /// hybrid), mppi, actor, or a plugin id. Default: the actor acts directly.
+    #[arg(long)]
+    planner: Option<String>,
     #[command(flatten)]
     common: TrainArgs,
 }
@@ -230,6 +234,10 @@ pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
             .map_or(String::new(), |p| p.display().to_string()),
         init_actor: !f.no_init_actor,
         init_critic: f.init_critic,
+        // MPPI plans on the reward head alone (the zero-shot setting).
+        planner_value: f.planner.as_deref() != Some("mppi"),
+        planner: f.planner.clone().unwrap_or_default(),
+        ..Default::default()
     });
     // The reference's fine-tuning protocol (seed-code §1.4, §4.2): 100k frames, the actor
     // collects the first 4k without updates, an update per 10 frames, 10 eval episodes every

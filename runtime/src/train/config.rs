@@ -133,6 +133,17 @@ pub struct FinetuneConfig {
     pub init_actor: bool,
     /// Copy the critic and the slow critic too.
     pub init_critic: bool,
+    /// The planner that acts from `mpc_from_frames` on (and in evaluation): a plugin id or a
+    /// short name (`dyna_mpc`, `mppi`, `actor`); empty: the actor acts directly.
+    pub planner: String,
+    /// Config TOML handed to the planner.
+    pub planner_config: String,
+    /// The planner's `evaluate` bootstraps with the slow critic (the reference's `use_value`);
+    /// false scores by the reward head alone (MPPI's zero-shot setting).
+    pub planner_value: bool,
+    /// Frames before the planner takes over from the actor (the reference: 5k, "to bootstrap
+    /// the reward predictor").
+    pub mpc_from_frames: u64,
 }
 
 impl Default for FinetuneConfig {
@@ -141,6 +152,10 @@ impl Default for FinetuneConfig {
             from: String::new(),
             init_actor: true,
             init_critic: false,
+            planner: String::new(),
+            planner_config: String::new(),
+            planner_value: true,
+            mpc_from_frames: 5000,
         }
     }
 }

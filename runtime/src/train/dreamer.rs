@@ -520,13 +520,8 @@ impl Dreamer {
         explore: bool,
         rng: &mut Rng,
     ) -> Result<Vec<f32>> {
-        let wm = &self.wm_frozen;
-        let embed = wm.encoder.forward(obs)?;
-        let first = Tensor::new(&[if is_first { 1.0f32 } else { 0.0 }], &self.dev)?;
-        let latent = wm
-            .rssm
-            .obs_step(&s.latent, &s.action, &embed, &first, rng)?;
-        let mut feat = wm.rssm.state_feat(&latent)?;
+        self.observe(obs, is_first, s, rng)?;
+        let mut feat = self.wm_frozen.rssm.state_feat(&s.latent)?;
         if let Some(c) = &s.context {
             feat = Tensor::cat(&[&feat, c], candle_core::D::Minus1)?;
         }
@@ -538,9 +533,32 @@ impl Dreamer {
             dist.mode()
         };
         let out = action.flatten_all()?.to_vec1::<f32>()?;
-        s.latent = latent;
         s.action = action;
         Ok(out)
+    }
+
+    /// The posterior update of a candle acting step (from `obs` and the last action taken),
+    /// without choosing an action: a planner chooses it from `s.latent`, then [`took`](Self::took).
+    pub fn observe(
+        &self,
+        obs: &Tensor,
+        is_first: bool,
+        s: &mut CandleActState,
+        rng: &mut Rng,
+    ) -> Result<()> {
+        let wm = &self.wm_frozen;
+        let embed = wm.encoder.forward(obs)?;
+        let first = Tensor::new(&[if is_first { 1.0f32 } else { 0.0 }], &self.dev)?;
+        s.latent = wm
+            .rssm
+            .obs_step(&s.latent, &s.action, &embed, &first, rng)?;
+        Ok(())
+    }
+
+    /// Records the action sent to the env, which the next posterior update conditions on.
+    pub fn took(&self, s: &mut CandleActState, action: &[f32]) -> Result<()> {
+        s.action = Tensor::from_vec(action.to_vec(), (1, action.len()), &self.dev)?;
+        Ok(())
     }
 }
 

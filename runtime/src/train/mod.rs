@@ -6,6 +6,7 @@ pub mod dreamer;
 pub mod explore;
 pub mod metrics;
 pub mod obs;
+pub mod plan;
 pub mod report;
 pub mod run;
 

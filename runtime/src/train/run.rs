@@ -28,14 +28,17 @@ use reverie_nn::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::config::{Config, ObsKind};
-use super::dreamer::{ActState, Dreamer, ImaginedReward, LearnerCounters, UpdateMetrics};
+use super::dreamer::{
+    ActState, CandleActState, Dreamer, ImaginedReward, LearnerCounters, UpdateMetrics,
+};
 use super::explore::{self, ExplorerHost};
 use super::metrics::Metrics;
 use super::obs::{batch_tensors, obs_tensor};
+use super::plan::DreamerModel;
 use super::report;
 use crate::checkpoint::{self, Part, RunCheckpoints};
 use crate::model::ObsSpace;
-use crate::plugin::{Env, EnvObs, Registry};
+use crate::plugin::{Env, EnvObs, Planner, Registry};
 use crate::replay::{Episode, RawBatch, Replay, ReplaySpec};
 
 /// What a run is for: where rewards come from, what learns and what acts.
@@ -86,6 +89,8 @@ pub struct Trainer {
     pub dir: PathBuf,
     pub agent: Dreamer,
     pub phase: Phase,
+    /// Fine-tuning's planner plugin (`finetune.planner`), if any.
+    planner: Option<Planner>,
     pub replay: Replay,
     pub registry: Registry,
     env_id: String,
@@ -126,6 +131,31 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
             }
         }
     })
+}
+
+/// One acting step through a planner plugin: the posterior update from `obs`, a plan on the
+/// world model from it (`use_value`: the slow critic bootstraps `evaluate`), and the action
+/// recorded for the next update.
+fn plan_step(
+    agent: &Dreamer,
+    planner: &mut Planner,
+    use_value: bool,
+    (obs, first): (&Tensor, bool),
+    act: &mut ActState,
+    explore: bool,
+    rng: &mut Rng,
+) -> Result<Vec<f32>> {
+    let ActState::Candle(c) = act else {
+        bail!("planning needs the candle acting state (Trainer::initial_act_state)");
+    };
+    agent.observe(obs, first, c, rng)?;
+    let CandleActState {
+        latent, context, ..
+    } = &*c;
+    let mut model = DreamerModel::new(agent, latent.clone(), context.clone(), rng, use_value);
+    let a = planner.plan(&mut model, explore)?;
+    agent.took(c, &a)?;
+    Ok(a)
 }
 
 /// Copies a snapshot's encoder, RSSM and decoder (and its actor, critics as `f` says) into a
@@ -269,6 +299,23 @@ impl Trainer {
             }
         }
         let rng_replay = rng.fork();
+        let planner = match cfg.finetune.as_ref().filter(|f| !f.planner.is_empty()) {
+            None => None,
+            Some(f) => {
+                let id = if f.planner.contains('.') {
+                    f.planner.clone()
+                } else {
+                    format!("org.reverie.planner.{}", f.planner)
+                };
+                let (low, high) = (vec![-1.0; action_dim], vec![1.0; action_dim]);
+                let seed = cfg.train.seed ^ 0x91A_4E55;
+                Some(
+                    registry
+                        .planner(&id, &f.planner_config, &low, &high, seed)
+                        .with_context(|| format!("creating planner {id}"))?,
+                )
+            }
+        };
         let pixels = match space {
             ObsSpace::Pixels {
                 height,
@@ -317,6 +364,7 @@ impl Trainer {
             dir,
             agent,
             phase,
+            planner,
             replay,
             registry,
             env_id,
@@ -367,6 +415,13 @@ impl Trainer {
         if let Ok(blob) = self.env.save() {
             let n = blob.len();
             tensors.push(("env_state".into(), Tensor::from_vec(blob, n, &self.dev)?));
+        }
+        if let Some(blob) = self.planner.as_ref().and_then(|p| p.save().ok()) {
+            let n = blob.len();
+            tensors.push((
+                "planner_state".into(),
+                Tensor::from_vec(blob, n, &self.dev)?,
+            ));
         }
         if let Phase::Pretrain(x) = &self.phase {
             let d = x.descriptor();
@@ -438,6 +493,9 @@ impl Trainer {
         if let Some(blob) = s.tensors.get("env_state") {
             self.env.load(&blob.to_vec1::<u8>()?)?;
         }
+        if let (Some(p), Some(blob)) = (&mut self.planner, s.tensors.get("planner_state")) {
+            p.load(&blob.to_vec1::<u8>()?)?;
+        }
         if let Phase::Pretrain(x) = &mut self.phase {
             let d = x.descriptor();
             let (id, version) = (a.meta("explorer")?, a.meta("explorer_version")?);
@@ -469,12 +527,19 @@ impl Trainer {
         let mut total = 0.0;
         for _ in 0..n {
             env.reset(&mut obs)?;
-            let mut st = self.agent.initial_act_state()?;
+            let mut st = self.initial_act_state()?;
             let mut first = true;
             let mut ret = 0.0f64;
             loop {
                 let o = obs_tensor(&obs, &self.space, &self.dev)?;
-                let a = self.agent.act(&o, first, &mut st, false, &mut rng)?;
+                // Evaluation plans whenever the run has a planner (the reference's eval with mpc).
+                let a = match &mut self.planner {
+                    Some(p) => {
+                        let value = self.cfg.finetune.as_ref().is_none_or(|f| f.planner_value);
+                        plan_step(&self.agent, p, value, (&o, first), &mut st, false, &mut rng)?
+                    }
+                    None => self.agent.act(&o, first, &mut st, false, &mut rng)?,
+                };
                 first = false;
                 let s = env.step(&a, &mut obs)?;
                 ret += s.reward as f64;
@@ -542,6 +607,18 @@ impl Trainer {
             bail!("parameters without gradient: {:?}", m.missing_grads);
         }
         Ok(extra)
+    }
+
+    /// A fresh acting state, on the candle path when a planner acts (it plans from the posterior)
+    /// and with the planner's warm start dropped.
+    fn initial_act_state(&mut self) -> Result<ActState> {
+        match &mut self.planner {
+            Some(p) => {
+                p.reset()?;
+                Ok(self.agent.initial_act_state_candle()?)
+            }
+            None => Ok(self.agent.initial_act_state()?),
+        }
     }
 
     /// A skill explorer's fresh context, which the actor is conditioned on from now (empty
@@ -681,7 +758,7 @@ impl Trainer {
             // Episode start.
             self.env.reset(&mut obs)?;
             let mut ep = Episode::default();
-            let mut act: ActState = self.agent.initial_act_state()?;
+            let mut act: ActState = self.initial_act_state()?;
             let mut context = self.next_context(&mut act)?;
             push(&mut ep, &obs, &zeros, 0.0, 1.0, &context);
             let mut first = true;
@@ -696,11 +773,27 @@ impl Trainer {
                     context = self.next_context(&mut act)?;
                 }
                 let seeding = frames < tc.num_seed_frames && !matches!(self.phase, Phase::Finetune);
+                let planning = self
+                    .cfg
+                    .finetune
+                    .as_ref()
+                    .filter(|f| frames >= f.mpc_from_frames);
                 let action = if seeding || self.acts_randomly() {
                     self.rng.uniform_vec(self.action_dim, -1.0, 1.0)
                 } else {
                     let o = obs_tensor(&obs, &self.space, &self.dev)?;
-                    self.agent.act(&o, first, &mut act, true, &mut self.rng)?
+                    match (&mut self.planner, planning) {
+                        (Some(p), Some(f)) => plan_step(
+                            &self.agent,
+                            p,
+                            f.planner_value,
+                            (&o, first),
+                            &mut act,
+                            true,
+                            &mut self.rng,
+                        )?,
+                        _ => self.agent.act(&o, first, &mut act, true, &mut self.rng)?,
+                    }
                 };
                 first = false;
                 if frames >= tc.num_seed_frames
