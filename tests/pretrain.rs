@@ -344,6 +344,8 @@ const SHIPPED: &[(&str, &str)] = &[
     ("apt", ""),
     ("diayn", "hidden = 32"),
     ("aps", "hidden = 32"),
+    // docs/plugins.md's guide explorer (examples/novelty), as a stranger would write it.
+    ("org.example.explorer.novelty", ""),
 ];
 
 #[test]

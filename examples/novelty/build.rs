@@ -1,0 +1,3 @@
+fn main() {
+    reverie_sdk::build::install_manifest()
+}
