@@ -51,6 +51,8 @@ impl Loaded {
     }
 }
 
+/// Loads a checkpoint file, refusing one with a NaN or infinity in any f32 tensor (a diverged
+/// run must not resume or be fine-tuned from silently).
 pub fn load(path: &Path) -> Result<Loaded> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let (_, md) = safetensors::SafeTensors::read_metadata(&bytes)
@@ -58,7 +60,27 @@ pub fn load(path: &Path) -> Result<Loaded> {
     let metadata = md.metadata().clone().unwrap_or_default();
     let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
         .with_context(|| format!("loading tensors of {}", path.display()))?;
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for name in names {
+        if let Some(i) = first_non_finite(&tensors[name])? {
+            bail!(
+                "{}: tensor {name} has a non-finite value at index {i}; the run that wrote it \
+                 diverged: resume from an earlier checkpoint or start again",
+                path.display()
+            );
+        }
+    }
     Ok(Loaded { tensors, metadata })
+}
+
+/// The index of the first NaN or infinity in an f32 tensor (other dtypes have none).
+pub fn first_non_finite(t: &Tensor) -> Result<Option<usize>> {
+    if t.dtype() != candle_core::DType::F32 {
+        return Ok(None);
+    }
+    let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
+    Ok(v.iter().position(|x| !x.is_finite()))
 }
 
 /// Checks the format version of a loaded checkpoint.
@@ -164,6 +186,15 @@ impl RunCheckpoints {
     /// Writes the checkpoint for `frames`, then points `LATEST` at it (the commit point) and
     /// keeps the two newest. Returns its folder.
     pub fn commit(&self, frames: u64, agent: &Part, state: &Part) -> Result<PathBuf> {
+        // A diverged learner never becomes LATEST: the previous checkpoint stays the one to resume.
+        for (name, t) in agent.tensors.iter().chain(&state.tensors) {
+            if let Some(i) = first_non_finite(t)? {
+                bail!(
+                    "not writing the checkpoint at {frames} frames: {name} has a non-finite value \
+                     at index {i} (the run diverged); the latest checkpoint is still the previous one"
+                );
+            }
+        }
         let name = format!("{frames:010}");
         let d = self.root.join(&name);
         std::fs::create_dir_all(&d)?;
@@ -226,6 +257,39 @@ mod tests {
         std::fs::write(&p, [255u8; 16]).unwrap();
         let e = read_metadata(&p).unwrap_err();
         assert!(format!("{e:#}").contains("not a safetensors file"), "{e:#}");
+    }
+
+    #[test]
+    fn non_finite_tensors_are_never_written_nor_loaded() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let ck = RunCheckpoints::new(dir.path());
+        let good = Tensor::new(&[1f32, 2.0], &Device::Cpu)?;
+        ck.commit(10, &Part::new(vec![("w".into(), good)]), &Part::new(vec![]))?;
+        let bad = Tensor::new(&[1f32, f32::NAN], &Device::Cpu)?;
+        let e = ck
+            .commit(
+                20,
+                &Part::new(vec![("rssm.w".into(), bad.clone())]),
+                &Part::new(vec![]),
+            )
+            .unwrap_err();
+        assert!(
+            format!("{e:#}").contains("rssm.w has a non-finite value at index 1"),
+            "{e:#}"
+        );
+        assert!(
+            ck.latest()?.ends_with("0000000010"),
+            "LATEST moved onto a NaN checkpoint"
+        );
+        // A file edited by hand is refused on load, naming the tensor.
+        let p = dir.path().join("x.safetensors");
+        save(&p, &[("actor.l0.weight".into(), bad)], HashMap::new())?;
+        let e = load(&p).err().unwrap();
+        assert!(
+            format!("{e:#}").contains("actor.l0.weight has a non-finite value"),
+            "{e:#}"
+        );
+        Ok(())
     }
 
     #[test]

@@ -252,3 +252,27 @@ fn a_killed_pretraining_run_resumes_exactly_with_its_explorer() {
         assert_eq!(snaps.len(), 1, "one snapshot at 800 frames");
     }
 }
+
+#[test]
+fn a_checkpoint_with_a_nan_weight_is_refused_on_resume() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("a");
+    let short: Vec<&str> = SHORT
+        .iter()
+        .map(|s| if *s == "1400" { "600" } else { s })
+        .collect();
+    run_to_end(&dir, &short, &[]);
+    // Overwrite the first f32 of the tensor data (safetensors: u64 header length, header, data).
+    let p = dir
+        .join("ckpt")
+        .join(format!("{:010}", latest_frames(&dir)))
+        .join("agent.safetensors");
+    let mut bytes = std::fs::read(&p).unwrap();
+    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    bytes[8 + header..12 + header].copy_from_slice(&f32::NAN.to_le_bytes());
+    std::fs::write(&p, bytes).unwrap();
+    let out = command(&dir, &short, &["--resume"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "resumed from a NaN weight");
+    assert!(err.contains("has a non-finite value at index 0"), "{err}");
+}
