@@ -48,6 +48,9 @@ pub struct StepInfo {
     pub grad_norm: f32,
     /// Names of parameters that had no gradient in the store.
     pub missing: Vec<String>,
+    /// The gradients were not finite: nothing was changed (no decay, no moment update, the step
+    /// count kept), as PyTorch's GradScaler skips such a step.
+    pub skipped: bool,
 }
 
 pub struct Adam {
@@ -104,6 +107,13 @@ impl Adam {
     /// Clip, decay, step. `grads` may hold gradients of other variables too; they are ignored.
     pub fn step(&mut self, grads: &GradStore) -> Result<StepInfo> {
         let norm = global_norm(&self.vars, grads)?;
+        if !norm.is_finite() {
+            return Ok(StepInfo {
+                grad_norm: norm,
+                missing: vec![],
+                skipped: true,
+            });
+        }
         // torch.nn.utils.clip_grad_norm_: scale by max_norm / (norm + 1e-6) when below 1.
         let scale = if self.cfg.clip > 0.0 {
             let c = self.cfg.clip / (norm as f64 + 1e-6);
@@ -148,6 +158,7 @@ impl Adam {
         Ok(StepInfo {
             grad_norm: norm,
             missing,
+            skipped: false,
         })
     }
 

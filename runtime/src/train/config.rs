@@ -28,6 +28,8 @@ pub struct TrainConfig {
     pub log_every_updates: u64,
     /// Open-loop prediction strip every this many frames (0: only at the end).
     pub report_every_frames: u64,
+    /// Stop the run after this many updates in a row with a skipped (non-finite) optimiser step.
+    pub max_skipped_updates: u64,
 }
 
 impl Default for TrainConfig {
@@ -44,6 +46,7 @@ impl Default for TrainConfig {
             checkpoint_every_frames: 10_000,
             log_every_updates: 50,
             report_every_frames: 0,
+            max_skipped_updates: 10,
         }
     }
 }

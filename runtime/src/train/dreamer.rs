@@ -64,6 +64,10 @@ pub struct UpdateMetrics {
     pub reward_norm_mag: f32,
     pub imag_return: f32,
     pub imag_value: f32,
+    /// Optimiser steps skipped in this update because their gradients were not finite (1/0).
+    pub skipped_model: f32,
+    pub skipped_actor: f32,
+    pub skipped_critic: f32,
     /// Parameters that got no gradient in this update (must stay empty).
     #[serde(skip)]
     pub missing_grads: Vec<String>,
@@ -262,6 +266,7 @@ impl Dreamer {
         self.weights_changed();
         drop(grads);
         m.missing_grads.extend(info.missing);
+        m.skipped_model = info.skipped as u8 as f32;
         m.model_grad_norm = info.grad_norm;
         m.model_loss = wm.loss;
         m.kl_loss = wm.kl_loss;
@@ -282,6 +287,7 @@ impl Dreamer {
         noise: &mut dyn Noise,
         m: &mut UpdateMetrics,
     ) -> Result<()> {
+        let mag = self.reward_norm.mag;
         let (actor_loss, critic_loss, ac, _) = self.behavior_losses(start, reward, noise)?;
         let ga = actor_loss.backward()?;
         let ia = self.actor_opt.step(&ga)?;
@@ -289,8 +295,14 @@ impl Dreamer {
         drop(ga);
         let gc = critic_loss.backward()?;
         let ic = self.critic_opt.step(&gc)?;
+        if ia.skipped || ic.skipped {
+            // A non-finite rollout leaves the reward normaliser as it found it.
+            self.reward_norm.mag = mag;
+        }
         m.missing_grads.extend(ia.missing);
         m.missing_grads.extend(ic.missing);
+        m.skipped_actor = ia.skipped as u8 as f32;
+        m.skipped_critic = ic.skipped as u8 as f32;
         m.actor_grad_norm = ia.grad_norm;
         m.critic_grad_norm = ic.grad_norm;
         m.actor_loss = ac.actor_loss;
@@ -720,6 +732,61 @@ mod tests {
         );
         cfg.model.decoder.cnn_kernels.clear();
         assert!(err(&cfg, 64).contains("agent.model.decoder.cnn_kernels"));
+    }
+
+    /// A NaN in a batch skips the world model's step (nothing changes: weights, moments, step
+    /// count, reward normaliser), and the next clean batch trains as usual.
+    #[test]
+    fn a_nan_in_a_batch_skips_the_step_and_changes_nothing() {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(0);
+        let obs = ObsSpace::State { dim: 5 };
+        let mut cfg = tiny_cfg();
+        cfg.behavior.reward_norm.momentum = 0.9;
+        let mut agent = Dreamer::new(&cfg, &obs, 2, &mut rng, &dev).unwrap();
+        agent
+            .update(&random_batch(&mut rng, &obs, 3, 5, 2), &mut rng)
+            .unwrap();
+        let snapshot = |a: &Dreamer| -> Vec<Vec<f32>> {
+            a.parameters()
+                .unwrap()
+                .iter()
+                .chain(&a.training_state().unwrap().0)
+                .map(|(_, t)| t.flatten_all().unwrap().to_vec1().unwrap())
+                .collect()
+        };
+        let (before, steps, mag) = (
+            snapshot(&agent),
+            agent.model_opt.steps(),
+            agent.reward_norm.mag,
+        );
+        let mut bad = random_batch(&mut rng, &obs, 3, 5, 2);
+        let mut v: Vec<f32> = bad.obs.flatten_all().unwrap().to_vec1().unwrap();
+        v[7] = f32::NAN;
+        bad.obs = Tensor::from_vec(v, bad.obs.dims(), &dev).unwrap();
+        let mut m = UpdateMetrics::default();
+        let out = agent.update_model(&bad, &mut rng, &mut m).unwrap();
+        assert_eq!(m.skipped_model, 1.0);
+        assert_eq!(agent.model_opt.steps(), steps);
+        assert!(
+            snapshot(&agent) == before,
+            "a skipped step changed the learner"
+        );
+        // A behaviour step from a NaN start is skipped too, and leaves the normaliser alone.
+        let mut start = out.observed.flat_states().unwrap();
+        let mut d: Vec<f32> = start.deter.flatten_all().unwrap().to_vec1().unwrap();
+        d[3] = f32::NAN;
+        start.deter = Tensor::from_vec(d, start.deter.dims(), &dev).unwrap();
+        agent
+            .update_behavior(&start, None, &mut rng, &mut m)
+            .unwrap();
+        assert_eq!((m.skipped_actor, m.skipped_critic), (1.0, 1.0));
+        assert_eq!(agent.reward_norm.mag, mag);
+        let m = agent
+            .update(&random_batch(&mut rng, &obs, 3, 5, 2), &mut rng)
+            .unwrap();
+        assert_eq!(m.skipped_model + m.skipped_actor + m.skipped_critic, 0.0);
+        assert!(m.model_loss.is_finite());
     }
 
     #[test]

@@ -107,6 +107,8 @@ pub struct Trainer {
     progress: bool,
     /// The last update's mean imagined reward before normalisation (the progress line's).
     last_intrinsic: Option<f64>,
+    /// Updates in a row with a skipped (non-finite) optimiser step.
+    skipped_in_a_row: u64,
 }
 
 fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
@@ -380,6 +382,7 @@ impl Trainer {
             dev,
             progress: opts.progress,
             last_intrinsic: None,
+            skipped_in_a_row: 0,
         })
     }
 
@@ -605,6 +608,30 @@ impl Trainer {
         }
         if !m.missing_grads.is_empty() {
             bail!("parameters without gradient: {:?}", m.missing_grads);
+        }
+        // A non-finite step is skipped (the optimiser changed nothing); many in a row is a
+        // diverged run, stopped before it can write anything.
+        let skipped: Vec<&str> = [
+            (m.skipped_model, "world model"),
+            (m.skipped_actor, "actor"),
+            (m.skipped_critic, "critic"),
+        ]
+        .iter()
+        .filter(|(s, _)| *s > 0.0)
+        .map(|(_, n)| *n)
+        .collect();
+        self.skipped_in_a_row = if skipped.is_empty() {
+            0
+        } else {
+            self.skipped_in_a_row + 1
+        };
+        if self.skipped_in_a_row > tc.max_skipped_updates {
+            bail!(
+                "{} updates in a row had non-finite gradients ({}): the run diverged; it stops \
+                 here and its latest checkpoint is the last good one (train.max_skipped_updates)",
+                self.skipped_in_a_row,
+                skipped.join(", ")
+            );
         }
         Ok(extra)
     }
