@@ -377,13 +377,20 @@ fn non_finite_outputs_are_detected_and_reported() {
         0,
     )
     .unwrap();
-    let e = planner.plan(&mut Fixed(vec![0.0]), false).unwrap_err();
+    let e = plan(&mut planner, &mut Fixed(vec![0.0]), false).unwrap_err();
     assert_eq!(e.status(), Some(RV_ERR_NON_FINITE));
     assert!(e.to_string().contains("planned action[0] is NaN"), "{e}");
 }
 
 /// A toy host model whose policy always proposes `self.0`.
 struct Fixed(Vec<f32>);
+
+/// One action planned on `model` without a budget.
+fn plan(p: &mut Planner, model: &mut Fixed, explore: bool) -> Result<Vec<f32>, PluginError> {
+    let mut a = vec![0.0; p.action_dim()];
+    p.plan(model, explore, None, &mut a)?;
+    Ok(a)
+}
 
 impl PlanningModel for Fixed {
     fn action_dim(&self) -> usize {
@@ -437,15 +444,15 @@ fn first_party_plugins_are_listed_and_work_through_the_abi() {
         .unwrap();
     actor.reset().unwrap();
     assert_eq!(
-        actor.plan(&mut Fixed(vec![0.25, -0.5]), true).unwrap(),
+        plan(&mut actor, &mut Fixed(vec![0.25, -0.5]), true).unwrap(),
         vec![0.25, -0.5]
     );
-    let e = actor.plan(&mut Fixed(vec![2.0, 0.0]), false).unwrap_err();
+    let e = plan(&mut actor, &mut Fixed(vec![2.0, 0.0]), false).unwrap_err();
     assert!(
         e.to_string().contains("RV_ERR_HOST") && e.to_string().contains("policy diverged"),
         "{e}"
     );
-    let e = actor.plan(&mut Fixed(vec![0.0]), false).unwrap_err();
+    let e = plan(&mut actor, &mut Fixed(vec![0.0]), false).unwrap_err();
     assert!(
         e.to_string().contains("1 action dims, the planner 2"),
         "{e}"

@@ -70,3 +70,39 @@ pub fn install_c_example(stem: &str, dir: &Path) -> PathBuf {
     .expect("copy the manifest");
     lib
 }
+
+/// Trains a tiny agent with the built `reverie` binary: 600 frames of `preset` (`tiny`: states,
+/// `tiny-pixels`: 32×32 frames) on the point mass, updates from frame 400, into the run folder
+/// `run`; returns the newest checkpoint's agent file.
+pub fn train_tiny(run: &Path, preset: &str) -> PathBuf {
+    let out = Command::new(build_dir().join("reverie"))
+        .args(["train", "--quiet", "--preset", preset, "--env", "pointmass"])
+        .args(["--frames", "600", "--run"])
+        .arg(run)
+        .args([
+            "--set",
+            "train.num_seed_frames=400",
+            "--set",
+            "train.batch_size=4",
+            "--set",
+            "train.batch_length=16",
+            "--set",
+            "replay.minlen=16",
+            "--set",
+            "agent.behavior.imag_horizon=5",
+            "--set",
+            "train.eval_every_frames=0",
+        ])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("run reverie");
+    assert!(
+        out.status.success(),
+        "reverie train failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let latest = std::fs::read_to_string(run.join("ckpt/LATEST")).expect("ckpt/LATEST");
+    run.join("ckpt")
+        .join(latest.trim())
+        .join("agent.safetensors")
+}

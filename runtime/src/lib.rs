@@ -3,8 +3,10 @@
 //! The core runtime: it loads explorers, planners and environments as C-ABI plugins
 //! ([`plugin`]) and trains a DreamerV2 world model ([`model`], [`behavior`], [`train`]): on an
 //! env's reward, or reward-free with an explorer ([`train::explore`]). The runtime never links
-//! MuJoCo or any explorer/planner code.
+//! MuJoCo or any explorer/planner code. [`agent`] serves a trained checkpoint to a host
+//! application (the step API).
 
+pub mod agent;
 pub mod behavior;
 pub mod checkpoint;
 pub mod cli;
@@ -12,3 +14,7 @@ pub mod model;
 pub mod plugin;
 pub mod replay;
 pub mod train;
+
+pub use agent::{
+    Agent, AgentError, AgentErrorKind, AgentOptions, AgentSpec, AgentState, Observation,
+};

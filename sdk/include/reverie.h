@@ -311,6 +311,10 @@ typedef struct rv_model_t {
   // Rolls the host policy out for `n` trajectories of `horizon` steps (`sample` 0: policy mean,
   // 1: sampled) and writes the actions `[n, horizon, A]` to `out_actions`.
   rv_status (*policy_rollout)(void *model_data, uint32_t n, uint32_t horizon, uint32_t sample, float *out_actions);
+  // Wall-clock time the `plan` call may take, in nanoseconds from its start (0: no budget).
+  // An anytime planner stops refining when the next iteration would not fit and returns its
+  // best plan so far. Appended: read it only when `struct_size` covers it.
+  uint64_t budget_ns;
 } rv_model_t;
 
 // The planner vtable. Required: every function except `save` and `load`.

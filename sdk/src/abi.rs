@@ -394,6 +394,10 @@ pub struct RvModel {
             out_actions: *mut f32,
         ) -> RvStatus,
     >,
+    /// Wall-clock time the `plan` call may take, in nanoseconds from its start (0: no budget).
+    /// An anytime planner stops refining when the next iteration would not fit and returns its
+    /// best plan so far. Appended: read it only when `struct_size` covers it.
+    pub budget_ns: u64,
 }
 
 /// The planner vtable. Required: every function except `save` and `load`.
@@ -572,8 +576,8 @@ mod layout {
         save @ 80, load @ 88);
     assert_layout!(RvPlannerSpec, 32, struct_size @ 0, action_dim @ 4, seed @ 8, action_low @ 16,
         action_high @ 24);
-    assert_layout!(RvModel, 32, struct_size @ 0, action_dim @ 4, model_data @ 8, evaluate @ 16,
-        policy_rollout @ 24);
+    assert_layout!(RvModel, 40, struct_size @ 0, action_dim @ 4, model_data @ 8, evaluate @ 16,
+        policy_rollout @ 24, budget_ns @ 32);
     assert_layout!(RvPlannerVtable, 64, struct_size @ 0, create @ 8, destroy @ 16, last_error @ 24,
         reset @ 32, plan @ 40, save @ 48, load @ 56);
     assert_layout!(RvEnvSpec, 40, struct_size @ 0, action_dim @ 4, obs_height @ 8, obs_width @ 12,

@@ -634,6 +634,11 @@ impl Planner {
         &self.h.desc
     }
 
+    /// Action size A.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
     /// Episode start.
     pub fn reset(&mut self) -> Result<(), PluginError> {
         // SAFETY: valid instance.
@@ -642,12 +647,22 @@ impl Planner {
         })
     }
 
-    /// Plans one action with `model`; `explore` is false in evaluation.
+    /// Plans one action with `model` into `action` `[A]`; `explore` is false in evaluation.
+    /// `budget` is the time the call may take (an anytime planner honours it; see `rv_model_t`).
     pub fn plan(
         &mut self,
         model: &mut dyn PlanningModel,
         explore: bool,
-    ) -> Result<Vec<f32>, PluginError> {
+        budget: Option<std::time::Duration>,
+        action: &mut [f32],
+    ) -> Result<(), PluginError> {
+        if action.len() != self.action_dim {
+            return Err(self.h.input(format!(
+                "the action buffer has {} values, the planner {}",
+                action.len(),
+                self.action_dim
+            )));
+        }
         if model.action_dim() != self.action_dim {
             return Err(self.h.input(format!(
                 "the model has {} action dims, the planner {}",
@@ -662,8 +677,9 @@ impl Planner {
             model_data: &mut bridge as *mut Bridge<'_> as *mut c_void,
             evaluate: Some(bridge_evaluate),
             policy_rollout: Some(bridge_rollout),
+            // At least 1 ns: 0 means no budget.
+            budget_ns: budget.map_or(0, |b| (b.as_nanos() as u64).max(1)),
         };
-        let mut action = vec![0f32; self.action_dim];
         let mode = if explore {
             RV_PLAN_EXPLORE
         } else {
@@ -691,8 +707,7 @@ impl Planner {
             });
         }
         self.h.status("plan", st)?;
-        self.h.finite("plan", "action", &action)?;
-        Ok(action)
+        self.h.finite("plan", "action", action)
     }
 
     /// The plugin's state blob.

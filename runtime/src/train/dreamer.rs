@@ -516,12 +516,26 @@ impl Dreamer {
     ) -> Result<Vec<f32>> {
         match state {
             ActState::Host(s) => {
-                let net = self.act_net()?;
-                with_f32(obs, |o| net.step(o, is_first, explore, rng, s))?;
+                with_f32(obs, |o| self.act_host(o, is_first, s, explore, rng))??;
                 Ok(s.action.clone())
             }
             ActState::Candle(s) => self.act_candle(obs, is_first, s, explore, rng),
         }
+    }
+
+    /// One step of the host acting engine from a pre-processed observation (C·H·W pixels in
+    /// [−0.5, 0.5] or the state vector), the action left in `s.action`. Allocates nothing once
+    /// the engine has its weights.
+    pub fn act_host(
+        &mut self,
+        obs: &[f32],
+        is_first: bool,
+        s: &mut ActLatent,
+        explore: bool,
+        rng: &mut Rng,
+    ) -> Result<()> {
+        self.act_net()?.step(obs, is_first, explore, rng, s);
+        Ok(())
     }
 
     fn act_candle(

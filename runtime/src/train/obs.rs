@@ -26,6 +26,12 @@ pub fn obs_tensor(obs: &EnvObs, space: &ObsSpace, dev: &Device) -> Result<Tensor
 
 fn hwc_to_chw(px: &[u8], h: usize, w: usize, c: usize) -> Vec<f32> {
     let mut out = vec![0f32; px.len()];
+    hwc_to_chw_into(px, h, w, c, &mut out);
+    out
+}
+
+/// [`obs_tensor`]'s pixel conversion into a caller's buffer of `h·w·c` values.
+pub fn hwc_to_chw_into(px: &[u8], h: usize, w: usize, c: usize, out: &mut [f32]) {
     for y in 0..h {
         for x in 0..w {
             for ch in 0..c {
@@ -33,7 +39,6 @@ fn hwc_to_chw(px: &[u8], h: usize, w: usize, c: usize) -> Vec<f32> {
             }
         }
     }
-    out
 }
 
 /// A sampled host batch as model tensors.

@@ -8,13 +8,56 @@
 //!   action influences R_1). Without a value (`use_value` false, MPPI): Σ r_1..r_H.
 //! * `policy_rollout` rolls the actor for H steps (sampled or its mean) and returns its actions.
 
+use std::time::Duration;
+
+use anyhow::{bail, Result};
 use candle_core::{Tensor, D};
 use reverie_nn::Rng;
 
-use super::dreamer::Dreamer;
+use super::dreamer::{ActState, CandleActState, Dreamer};
 use crate::behavior::{lambda_return, Imagined};
 use crate::model::State;
-use crate::plugin::PlanningModel;
+use crate::plugin::{Planner, PlanningModel};
+
+/// The plugin id a planner name stands for: an id (with a dot) as it is, a short name
+/// (`dyna_mpc`) as `org.reverie.planner.<name>`.
+pub fn planner_id(name: &str) -> String {
+    if name.contains('.') {
+        name.to_string()
+    } else {
+        format!("org.reverie.planner.{name}")
+    }
+}
+
+/// One acting step through a planner plugin: the posterior update from `obs`, a plan on the
+/// world model from it (`use_value`: the slow critic bootstraps `evaluate`) within `budget`
+/// into `action` `[A]`, and the action recorded for the next update.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_step(
+    agent: &Dreamer,
+    planner: &mut Planner,
+    use_value: bool,
+    (obs, first): (&Tensor, bool),
+    act: &mut ActState,
+    explore: bool,
+    rng: &mut Rng,
+    budget: Option<Duration>,
+    action: &mut [f32],
+) -> Result<()> {
+    let ActState::Candle(c) = act else {
+        bail!("planning needs the candle acting state (Dreamer::initial_act_state_candle)");
+    };
+    let started = std::time::Instant::now();
+    agent.observe(obs, first, c, rng)?;
+    let CandleActState {
+        latent, context, ..
+    } = &*c;
+    let mut model = DreamerModel::new(agent, latent.clone(), context.clone(), rng, use_value);
+    let left = budget.map(|b| b.saturating_sub(started.elapsed()));
+    planner.plan(&mut model, explore, left, action)?;
+    agent.took(c, action)?;
+    Ok(())
+}
 
 pub struct DreamerModel<'a> {
     agent: &'a Dreamer,

@@ -28,13 +28,11 @@ use reverie_nn::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::config::{Config, ObsKind};
-use super::dreamer::{
-    ActState, CandleActState, Dreamer, ImaginedReward, LearnerCounters, UpdateMetrics,
-};
+use super::dreamer::{ActState, Dreamer, ImaginedReward, LearnerCounters, UpdateMetrics};
 use super::explore::{self, ExplorerHost};
 use super::metrics::Metrics;
 use super::obs::{batch_tensors, obs_tensor};
-use super::plan::DreamerModel;
+use super::plan::{plan_step, planner_id};
 use super::report;
 use crate::checkpoint::{self, Part, RunCheckpoints};
 use crate::model::ObsSpace;
@@ -133,31 +131,6 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
             }
         }
     })
-}
-
-/// One acting step through a planner plugin: the posterior update from `obs`, a plan on the
-/// world model from it (`use_value`: the slow critic bootstraps `evaluate`), and the action
-/// recorded for the next update.
-fn plan_step(
-    agent: &Dreamer,
-    planner: &mut Planner,
-    use_value: bool,
-    (obs, first): (&Tensor, bool),
-    act: &mut ActState,
-    explore: bool,
-    rng: &mut Rng,
-) -> Result<Vec<f32>> {
-    let ActState::Candle(c) = act else {
-        bail!("planning needs the candle acting state (Trainer::initial_act_state)");
-    };
-    agent.observe(obs, first, c, rng)?;
-    let CandleActState {
-        latent, context, ..
-    } = &*c;
-    let mut model = DreamerModel::new(agent, latent.clone(), context.clone(), rng, use_value);
-    let a = planner.plan(&mut model, explore)?;
-    agent.took(c, &a)?;
-    Ok(a)
 }
 
 /// Copies a snapshot's encoder, RSSM and decoder (and its actor, critics as `f` says) into a
@@ -304,11 +277,7 @@ impl Trainer {
         let planner = match cfg.finetune.as_ref().filter(|f| !f.planner.is_empty()) {
             None => None,
             Some(f) => {
-                let id = if f.planner.contains('.') {
-                    f.planner.clone()
-                } else {
-                    format!("org.reverie.planner.{}", f.planner)
-                };
+                let id = planner_id(&f.planner);
                 let (low, high) = (vec![-1.0; action_dim], vec![1.0; action_dim]);
                 let seed = cfg.train.seed ^ 0x91A_4E55;
                 Some(
@@ -539,7 +508,20 @@ impl Trainer {
                 let a = match &mut self.planner {
                     Some(p) => {
                         let value = self.cfg.finetune.as_ref().is_none_or(|f| f.planner_value);
-                        plan_step(&self.agent, p, value, (&o, first), &mut st, false, &mut rng)?
+                        let mut a = vec![0.0; self.action_dim];
+                        let step = (&o, first);
+                        plan_step(
+                            &self.agent,
+                            p,
+                            value,
+                            step,
+                            &mut st,
+                            false,
+                            &mut rng,
+                            None,
+                            &mut a,
+                        )?;
+                        a
                     }
                     None => self.agent.act(&o, first, &mut st, false, &mut rng)?,
                 };
@@ -810,15 +792,21 @@ impl Trainer {
                 } else {
                     let o = obs_tensor(&obs, &self.space, &self.dev)?;
                     match (&mut self.planner, planning) {
-                        (Some(p), Some(f)) => plan_step(
-                            &self.agent,
-                            p,
-                            f.planner_value,
-                            (&o, first),
-                            &mut act,
-                            true,
-                            &mut self.rng,
-                        )?,
+                        (Some(p), Some(f)) => {
+                            let mut a = vec![0.0; self.action_dim];
+                            plan_step(
+                                &self.agent,
+                                p,
+                                f.planner_value,
+                                (&o, first),
+                                &mut act,
+                                true,
+                                &mut self.rng,
+                                None,
+                                &mut a,
+                            )?;
+                            a
+                        }
                         _ => self.agent.act(&o, first, &mut act, true, &mut self.rng)?,
                     }
                 };

@@ -210,6 +210,13 @@ impl<'a> Model<'a> {
         self.raw.action_dim as usize
     }
 
+    /// The time this `plan` call may take (`None`: no budget, or a host older than the field).
+    pub fn budget(&self) -> Option<core::time::Duration> {
+        let covered = self.raw.struct_size as usize >= core::mem::size_of::<RvModel>();
+        (covered && self.raw.budget_ns > 0)
+            .then(|| core::time::Duration::from_nanos(self.raw.budget_ns))
+    }
+
     /// Scores `n` sequences `actions` `[n, horizon, A]` into `returns` `[n]`.
     pub fn evaluate(
         &self,

@@ -23,6 +23,15 @@
 //! Random numbers are drawn in exactly that order: the iterations' normals, the uniform, then (in
 //! explore mode) the A noise normals. Every buffer is allocated at creation; `plan` allocates
 //! nothing.
+//!
+//! **Anytime** (the host's `budget_ns`): before each iteration the core predicts its cost (the
+//! slowest iteration of this call, or of the last call for the first one) and stops when it
+//! would end past the budget. Stopped after some iterations, the action is the first step of the
+//! current mean (the elites' smoothed mean) instead of a drawn elite; stopped before the first,
+//! it is the host policy's action (`policy_rollout(1, 1)`, its mean in evaluation). Either way
+//! the warm start keeps the current mean.
+
+use std::time::{Duration, Instant};
 
 use reverie_sdk::{Model, PlannerSpec, PluginError, PluginResult, RV_ERR_NON_FINITE};
 
@@ -33,6 +42,10 @@ use crate::CemConfig;
 pub trait PlanModel {
     /// Action size.
     fn action_dim(&self) -> usize;
+    /// The time one `plan` call may take (`None`: no budget).
+    fn budget(&self) -> Option<Duration> {
+        None
+    }
     /// Scores `n` sequences `actions` `[n, horizon, A]` into `returns` `[n]` (higher is better).
     fn evaluate(
         &mut self,
@@ -54,6 +67,9 @@ pub trait PlanModel {
 impl PlanModel for &Model<'_> {
     fn action_dim(&self) -> usize {
         Model::action_dim(self)
+    }
+    fn budget(&self) -> Option<Duration> {
+        Model::budget(self)
     }
     fn evaluate(
         &mut self,
@@ -88,6 +104,8 @@ pub struct Trace {
     pub std: Vec<f32>,
     /// Whether the call started from the shifted previous mean.
     pub warm: bool,
+    /// Iterations run (fewer than configured when the budget stopped the call).
+    pub iterations: usize,
 }
 
 /// A planner instance's whole state: settings, bounds, RNG, warm start and work buffers.
@@ -109,6 +127,10 @@ pub struct Cem {
     weights: Vec<f32>,
     cdf: Vec<f64>,
     eps: Vec<f32>,
+    /// `[A]`: the host policy's action when no iteration fits the budget.
+    policy: Vec<f32>,
+    /// The slowest iteration of the last call (the first iteration's cost prediction).
+    iteration_time: Option<Duration>,
     trace: Option<Trace>,
 }
 
@@ -156,6 +178,8 @@ impl Cem {
             weights: vec![0.0; cfg.elites],
             cdf: vec![0.0; cfg.elites],
             eps: vec![0.0; cfg.samples * ha],
+            policy: vec![0.0; a],
+            iteration_time: None,
             trace: None,
         })
     }
@@ -219,6 +243,7 @@ impl Cem {
         let c = self.cfg;
         let (h, s, p, k) = (c.horizon, c.samples, c.policy_samples(), c.elites);
         let (ha, n) = (h * a, s + p);
+        let (start, budget) = (Instant::now(), model.budget());
 
         // Warm start: the previous call's mean shifted one step, the last step 0.
         let warm = self.has_prev;
@@ -251,7 +276,20 @@ impl Cem {
             t.warm = warm;
         }
 
-        for _ in 0..c.iterations {
+        let mut done = 0;
+        let mut slowest = Duration::ZERO;
+        while done < c.iterations {
+            let predicted = if done == 0 {
+                self.iteration_time
+            } else {
+                Some(slowest)
+            };
+            if let (Some(b), Some(t)) = (budget, predicted) {
+                if start.elapsed() + t > b {
+                    break;
+                }
+            }
+            let began = Instant::now();
             noise.normals(&mut self.eps);
             for (cand, eps) in self.cand[..s * ha]
                 .chunks_exact_mut(ha)
@@ -325,6 +363,17 @@ impl Cem {
             if let Some(t) = &mut self.trace {
                 t.elites.push(elites.to_vec());
             }
+            slowest = slowest.max(began.elapsed());
+            done += 1;
+        }
+        if done > 0 {
+            self.iteration_time = Some(slowest);
+        }
+        if let Some(t) = &mut self.trace {
+            t.iterations = done;
+        }
+        if done < c.iterations {
+            return self.finish_early(model, noise, done, explore, action);
         }
 
         // One elite drawn from the last weights (numpy `choice`: cdf normalised by its last value,
@@ -344,6 +393,48 @@ impl Cem {
         self.prev_mean.copy_from_slice(&self.mean);
         self.has_prev = true;
 
+        self.finish(noise, explore, action);
+        if let Some(t) = &mut self.trace {
+            t.chosen = chosen;
+        }
+        Ok(())
+    }
+
+    /// The action of a call the budget stopped after `done` iterations (module docs).
+    fn finish_early(
+        &mut self,
+        model: &mut impl PlanModel,
+        noise: &mut impl Noise,
+        done: usize,
+        explore: bool,
+        action: &mut [f32],
+    ) -> PluginResult<()> {
+        let a = self.a;
+        if done == 0 {
+            model.policy_rollout(1, 1, explore, &mut self.policy)?;
+            if let Some(i) = self.policy.iter().position(|v| !v.is_finite()) {
+                return Err(PluginError::new(
+                    RV_ERR_NON_FINITE,
+                    format!(
+                        "{}: policy_rollout wrote {} at dim {i}",
+                        self.name, self.policy[i]
+                    ),
+                ));
+            }
+            action.copy_from_slice(&self.policy);
+        } else {
+            action.copy_from_slice(&self.mean[..a]);
+        }
+        self.prev_mean.copy_from_slice(&self.mean);
+        self.has_prev |= done > 0;
+        // The policy's sample already carries its own noise.
+        self.finish(noise, explore && done > 0, action);
+        Ok(())
+    }
+
+    /// Adds the exploration noise (`explore`), clamps, and records the trace.
+    fn finish(&mut self, noise: &mut impl Noise, explore: bool, action: &mut [f32]) {
+        let a = self.a;
         if explore {
             let z = &mut self.eps[..a];
             noise.normals(z);
@@ -360,11 +451,9 @@ impl Cem {
             *x = x.clamp(l, hi);
         }
         if let Some(t) = &mut self.trace {
-            t.chosen = chosen;
             t.mean.clone_from(&self.mean);
             t.std.clone_from(&self.std);
         }
-        Ok(())
     }
 
     /// The state blob: magic `RVPLNST\0`, format version (u32 LE), the plugin id (u32 length +

@@ -2,6 +2,7 @@
 //! (runtime/src/plugin/instance.rs), with a toy model whose return is a known quadratic.
 
 use core::ffi::{c_char, c_void, CStr};
+use std::time::Duration;
 
 use reverie_sdk::{
     RvInstance, RvModel, RvPlannerSpec, RvPlannerVtable, RvPluginEntryFn, RvStatus, RvWriter,
@@ -12,7 +13,7 @@ use reverie_sdk::{
 pub type CallError = (RvStatus, String);
 
 /// A toy world model: `evaluate` returns `−scale · Σ_t ‖a_t − target_t‖²`; `policy_rollout`
-/// writes `policy` (`[H, A]`) for every trajectory. It records every call.
+/// writes the first steps of `policy` (`[H, A]`) for every trajectory. It records every call.
 #[derive(Debug, Clone)]
 pub struct Toy {
     /// Action size.
@@ -33,6 +34,10 @@ pub struct Toy {
     pub first_candidates: Option<Vec<f32>>,
     /// Make `evaluate` fail.
     pub fail: bool,
+    /// The time budget the toy hands the planner (`rv_model_t.budget_ns`).
+    pub budget: Option<Duration>,
+    /// How long each `evaluate` sleeps (a model with a known cost).
+    pub evaluate_delay: Duration,
 }
 
 impl Toy {
@@ -49,6 +54,8 @@ impl Toy {
             rollout_calls: Vec::new(),
             first_candidates: None,
             fail: false,
+            budget: None,
+            evaluate_delay: Duration::ZERO,
         }
     }
 
@@ -77,6 +84,7 @@ impl Toy {
             model_data: self as *mut Toy as *mut c_void,
             evaluate: Some(toy_evaluate),
             policy_rollout: Some(toy_rollout),
+            budget_ns: self.budget.map_or(0, |b| b.as_nanos() as u64),
         }
     }
 }
@@ -94,6 +102,7 @@ unsafe extern "C" fn toy_evaluate(
     if toy.fail {
         return RV_ERR_INTERNAL;
     }
+    std::thread::sleep(toy.evaluate_delay);
     if h != toy.horizon {
         return RV_ERR_INVALID_ARGUMENT;
     }
@@ -119,13 +128,13 @@ unsafe extern "C" fn toy_rollout(
     let toy = &mut *(data as *mut Toy);
     let (n, h) = (n as usize, h as usize);
     toy.rollout_calls.push((n, h, sample != 0));
-    if h != toy.horizon {
+    if h == 0 || h > toy.horizon {
         return RV_ERR_INVALID_ARGUMENT;
     }
     let ha = h * toy.a;
     let out = core::slice::from_raw_parts_mut(out, n * ha);
     for seq in out.chunks_exact_mut(ha) {
-        seq.copy_from_slice(&toy.policy);
+        seq.copy_from_slice(&toy.policy[..ha]);
     }
     RV_OK
 }

@@ -1,6 +1,8 @@
 //! Dyna-MPC through its C vtable, as the host drives it, on a toy model whose return is
 //! `−scale · Σ_t ‖a_t − a*_t‖²` (the optimum a* is known).
 
+use std::time::{Duration, Instant};
+
 use reverie_planner_common::testing::{blob_prev_mean, max_abs_diff, planners, Toy, VtPlanner};
 use reverie_planner_dyna_mpc::rv_plugin_entry;
 use reverie_sdk::{
@@ -277,4 +279,60 @@ fn bad_bounds_and_host_failures_are_errors() {
     let mut short = Toy::new(A, 3, vec![0.0; 3 * A], 1.0);
     let (st, _) = p.plan(&mut short, false).unwrap_err();
     assert_eq!(st, RV_ERR_HOST);
+}
+
+#[test]
+fn a_budget_every_iteration_fits_in_changes_nothing() {
+    let (mut free, mut timed) = (planner("", 3), planner("", 3));
+    let (mut m1, mut m2) = (toy(neg(&target())), toy(neg(&target())));
+    m2.budget = Some(Duration::from_secs(60));
+    for _ in 0..3 {
+        assert_eq!(
+            free.plan(&mut m1, true).unwrap(),
+            timed.plan(&mut m2, true).unwrap()
+        );
+    }
+    assert_eq!(m2.evaluate_calls.len(), 36);
+}
+
+#[test]
+fn the_budget_stops_refining_and_the_action_is_the_current_mean() {
+    let mut p = planner("", 5);
+    let mut m = toy(neg(&target()));
+    m.evaluate_delay = Duration::from_millis(4);
+    let budget = Duration::from_millis(25);
+    m.budget = Some(budget);
+    let mut longest = Duration::ZERO;
+    for call in 0..4 {
+        m.clear();
+        let t = Instant::now();
+        let a = p.plan(&mut m, false).unwrap();
+        longest = longest.max(t.elapsed());
+        let done = m.evaluate_calls.len();
+        eprintln!("call {call}: {done} iterations in {:?}", t.elapsed());
+        assert!(
+            (1..12).contains(&done),
+            "{done} iterations in a 25 ms budget"
+        );
+        // The warm start keeps the mean the action came from.
+        let mean = blob_prev_mean(&p.save().unwrap()).expect("a warm start");
+        assert_eq!(a, mean[..A]);
+    }
+    // Each 4 ms iteration starts only if it ends within the budget (sleep overruns on a busy
+    // machine are the slack).
+    assert!(longest < budget * 2, "a call took {longest:?}");
+}
+
+#[test]
+fn when_no_iteration_fits_the_action_is_the_policy_mean() {
+    let mut p = planner("", 9);
+    let mut m = toy(vec![0.25, -0.75, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    m.evaluate_delay = Duration::from_millis(3);
+    p.plan(&mut m, false).unwrap(); // learns what an iteration costs
+    m.clear();
+    m.budget = Some(Duration::from_micros(100));
+    let a = p.plan(&mut m, false).unwrap();
+    assert!(m.evaluate_calls.is_empty(), "{:?}", m.evaluate_calls);
+    assert_eq!(m.rollout_calls.last(), Some(&(1, 1, false)));
+    assert_eq!(a, vec![0.25, -0.75]);
 }
