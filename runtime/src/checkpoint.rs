@@ -136,6 +136,26 @@ impl Part {
     }
 }
 
+/// The deployable part of a checkpoint: `parameters` with the metadata that rebuilds their model
+/// (the resolved config, observation space, action size, env id and frames trained).
+pub fn agent_part(
+    parameters: Vec<(String, Tensor)>,
+    cfg: &crate::train::Config,
+    space: &crate::model::ObsSpace,
+    action_dim: usize,
+    env: &str,
+    frames: u64,
+) -> Result<Part> {
+    let mut part = Part::new(parameters);
+    let md = &mut part.metadata;
+    md.insert("config".into(), serde_json::to_string(cfg)?);
+    md.insert("obs_space".into(), serde_json::to_string(space)?);
+    md.insert("action_dim".into(), action_dim.to_string());
+    md.insert("env".into(), env.to_string());
+    md.insert("frames".into(), frames.to_string());
+    Ok(part)
+}
+
 pub const AGENT_FILE: &str = "agent.safetensors";
 pub const STATE_FILE: &str = "state.safetensors";
 
@@ -167,9 +187,43 @@ impl RunCheckpoints {
         Ok(self.root.join(name.trim()))
     }
 
-    /// The metadata of the newest checkpoint's agent file (a header-only read).
+    /// Every checkpoint folder, the one `LATEST` names first, then the others newest first (a
+    /// damaged latest checkpoint falls back to the one before it).
+    pub fn newest_first(&self) -> Result<Vec<PathBuf>> {
+        let mut dirs: Vec<PathBuf> = std::fs::read_dir(&self.root)
+            .map(|r| {
+                r.filter_map(|e| e.ok())
+                    .map(|e| e.path())
+                    .filter(|p| p.is_dir())
+                    .collect()
+            })
+            .unwrap_or_default();
+        dirs.sort();
+        dirs.reverse();
+        if let Some(i) = self
+            .latest()
+            .ok()
+            .and_then(|l| dirs.iter().position(|d| *d == l))
+        {
+            let l = dirs.remove(i);
+            dirs.insert(0, l);
+        }
+        if dirs.is_empty() {
+            bail!(
+                "{} has no checkpoint",
+                self.root.parent().unwrap_or(&self.root).display()
+            );
+        }
+        Ok(dirs)
+    }
+
+    /// The metadata of the newest checkpoint whose agent file has a readable header.
     pub fn latest_metadata(&self) -> Result<HashMap<String, String>> {
-        let md = read_metadata(&self.latest()?.join(AGENT_FILE))?;
+        let dirs = self.newest_first()?;
+        let md = dirs
+            .iter()
+            .find_map(|d| read_metadata(&d.join(AGENT_FILE)).ok())
+            .map_or_else(|| read_metadata(&dirs[0].join(AGENT_FILE)), Ok)?;
         let v: u32 = md
             .get("format_version")
             .context("checkpoint metadata has no `format_version`")?

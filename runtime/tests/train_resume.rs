@@ -254,25 +254,111 @@ fn a_killed_pretraining_run_resumes_exactly_with_its_explorer() {
 }
 
 #[test]
-fn a_checkpoint_with_a_nan_weight_is_refused_on_resume() {
+fn a_damaged_latest_checkpoint_falls_back_to_the_one_before() {
     let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path().join("a");
+    let base = tmp.path().join("base");
     let short: Vec<&str> = SHORT
         .iter()
         .map(|s| if *s == "1400" { "600" } else { s })
         .collect();
-    run_to_end(&dir, &short, &[]);
-    // Overwrite the first f32 of the tensor data (safetensors: u64 header length, header, data).
-    let p = dir
-        .join("ckpt")
-        .join(format!("{:010}", latest_frames(&dir)))
-        .join("agent.safetensors");
-    let mut bytes = std::fs::read(&p).unwrap();
-    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    bytes[8 + header..12 + header].copy_from_slice(&f32::NAN.to_le_bytes());
-    std::fs::write(&p, bytes).unwrap();
+    let longer: Vec<&str> = SHORT
+        .iter()
+        .map(|s| if *s == "1400" { "800" } else { s })
+        .collect();
+    run_to_end(&base, &short, &[]);
+    assert_eq!(latest_frames(&base), 600);
+    let file = |dir: &Path, frames: u64, name: &str| {
+        dir.join("ckpt").join(format!("{frames:010}")).join(name)
+    };
+    // Overwrites the first f32 of the tensor data (safetensors: u64 header length, header, data).
+    let nan = |p: &Path| {
+        let mut bytes = std::fs::read(p).unwrap();
+        let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        bytes[8 + header..12 + header].copy_from_slice(&f32::NAN.to_le_bytes());
+        std::fs::write(p, bytes).unwrap();
+    };
+    let truncate = |p: &Path| {
+        let bytes = std::fs::read(p).unwrap();
+        std::fs::write(p, &bytes[..bytes.len() / 2]).unwrap();
+    };
+    let garbage = |p: &Path| std::fs::write(p, b"not a checkpoint").unwrap();
+    let drop_tensor = |p: &Path| {
+        let l = reverie::checkpoint::load(p).unwrap();
+        let mut t: Vec<_> = l
+            .tensors
+            .into_iter()
+            .filter(|(n, _)| !n.starts_with("rssm."))
+            .collect();
+        t.sort_by(|a, b| a.0.cmp(&b.0));
+        reverie::checkpoint::save(p, &t, l.metadata).unwrap();
+    };
+    type Damage<'a> = &'a dyn Fn(&Path);
+    let cases: [(&str, &str, Damage, &str); 4] = [
+        (
+            "nan",
+            "agent.safetensors",
+            &nan,
+            "has a non-finite value at index 0",
+        ),
+        (
+            "truncated",
+            "agent.safetensors",
+            &truncate,
+            "agent.safetensors",
+        ),
+        (
+            "garbage state",
+            "state.safetensors",
+            &garbage,
+            "state.safetensors",
+        ),
+        ("missing tensor", "agent.safetensors", &drop_tensor, "rssm."),
+    ];
+    for (what, name, damage, reason) in cases {
+        let dir = tmp.path().join(what.replace(' ', "_"));
+        copy_dir(&base, &dir);
+        damage(&file(&dir, 600, name));
+        let out = command(&dir, &longer, &["--resume"]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{what}: {err}");
+        assert!(
+            err.contains("warning: skipped the damaged checkpoint")
+                && err.contains("0000000600")
+                && err.contains(reason),
+            "{what}: {err}"
+        );
+        assert!(err.contains("resumed"), "{what}: {err}");
+        assert_eq!(
+            latest_frames(&dir),
+            800,
+            "{what}: trained on from the checkpoint at 400"
+        );
+    }
+    // Both kept checkpoints damaged: the run refuses, naming each.
+    let dir = tmp.path().join("both");
+    copy_dir(&base, &dir);
+    nan(&file(&dir, 600, "agent.safetensors"));
+    garbage(&file(&dir, 400, "state.safetensors"));
     let out = command(&dir, &short, &["--resume"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "resumed from a NaN weight");
-    assert!(err.contains("has a non-finite value at index 0"), "{err}");
+    assert!(!out.status.success(), "resumed from damaged checkpoints");
+    assert!(
+        err.contains("no checkpoint of")
+            && err.contains("0000000600")
+            && err.contains("0000000400"),
+        "{err}"
+    );
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
 }

@@ -305,7 +305,12 @@ fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) 
     };
     let mut t = Trainer::new(cfg, registry, &opts)?;
     if a.resume {
-        t.resume()?;
+        for (d, e) in t.resume()? {
+            eprintln!(
+                "warning: skipped the damaged checkpoint {}: {e:#}",
+                d.display()
+            );
+        }
         eprintln!(
             "resumed {} at {} agent steps, {} episodes, {} updates",
             dir.display(),

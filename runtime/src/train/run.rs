@@ -376,13 +376,15 @@ impl Trainer {
     /// Writes the checkpoint for the current (episode-boundary) state, and the snapshot when
     /// this is the first episode end at or after the next `explore.snapshots` entry.
     pub fn save_checkpoint(&mut self) -> Result<()> {
-        let mut agent = Part::new(self.agent.parameters()?);
+        let mut agent = checkpoint::agent_part(
+            self.agent.parameters()?,
+            &self.cfg,
+            &self.space,
+            self.action_dim,
+            &self.env_id,
+            self.frames(),
+        )?;
         let md = &mut agent.metadata;
-        md.insert("config".into(), serde_json::to_string(&self.cfg)?);
-        md.insert("obs_space".into(), serde_json::to_string(&self.space)?);
-        md.insert("action_dim".into(), self.action_dim.to_string());
-        md.insert("env".into(), self.env_id.clone());
-        md.insert("frames".into(), self.frames().to_string());
         let (mut tensors, counters) = self.agent.training_state()?;
         if let Ok(blob) = self.env.save() {
             let n = blob.len();
@@ -441,9 +443,29 @@ impl Trainer {
     }
 
     /// Restores weights, optimisers, counters, RNGs, replay position, logs, the env's and the
-    /// explorer's state.
-    pub fn resume(&mut self) -> Result<()> {
-        let d = RunCheckpoints::new(&self.dir).latest()?;
+    /// explorer's state from the newest checkpoint that restores; the damaged ones skipped on
+    /// the way are returned, each with its error (the caller warns).
+    pub fn resume(&mut self) -> Result<Vec<(PathBuf, anyhow::Error)>> {
+        let mut skipped = Vec::new();
+        for d in RunCheckpoints::new(&self.dir).newest_first()? {
+            // A failed restore may have loaded part of a checkpoint; the next one overwrites all.
+            match self.restore(&d) {
+                Ok(()) => return Ok(skipped),
+                Err(e) => skipped.push((d, e)),
+            }
+        }
+        let why: Vec<String> = skipped
+            .iter()
+            .map(|(d, e)| format!("{}: {e:#}", d.display()))
+            .collect();
+        bail!(
+            "no checkpoint of {} restores:\n  {}",
+            self.dir.display(),
+            why.join("\n  ")
+        )
+    }
+
+    fn restore(&mut self, d: &Path) -> Result<()> {
         let a = checkpoint::load(&d.join(checkpoint::AGENT_FILE))?;
         checkpoint::check_version(&a)?;
         self.agent.load_parameters(&a.tensors)?;

@@ -25,11 +25,12 @@
 //! nothing.
 //!
 //! **Anytime** (the host's `budget_ns`): before each iteration the core predicts its cost (the
-//! slowest iteration of this call, or of the last call for the first one) and stops when it
-//! would end past the budget. Stopped after some iterations, the action is the first step of the
-//! current mean (the elites' smoothed mean) instead of a drawn elite; stopped before the first,
-//! it is the host policy's action (`policy_rollout(1, 1)`, its mean in evaluation). Either way
-//! the warm start keeps the current mean.
+//! slowest iteration of this call; for the first, of the last call, decayed by 0.8 for each call
+//! in which none fitted) and stops when it would end past the budget. Stopped after some
+//! iterations, the action is the first step of the current mean (the elites' smoothed mean)
+//! instead of a drawn elite; stopped before the first, it is the host policy's action
+//! (`policy_rollout(1, 1)`, its mean in evaluation). Either way the warm start keeps the current
+//! mean.
 
 use std::time::{Duration, Instant};
 
@@ -366,9 +367,12 @@ impl Cem {
             slowest = slowest.max(began.elapsed());
             done += 1;
         }
-        if done > 0 {
-            self.iteration_time = Some(slowest);
-        }
+        // Not one iteration fitted: the estimate decays, so one slow iteration (a busy machine)
+        // does not rule out refining in every later call.
+        self.iteration_time = match done {
+            0 => self.iteration_time.map(|t| t.mul_f32(0.8)),
+            _ => Some(slowest),
+        };
         if let Some(t) = &mut self.trace {
             t.iterations = done;
         }
