@@ -1,6 +1,6 @@
 //! The `reverie` binary as a user runs it.
 
-use reverie_tests::{build_dir, compile_c};
+use reverie_tests::{build_dir, compile_c, train_tiny};
 use std::process::Command;
 
 fn reverie(args: &[&str]) -> (bool, String, String) {
@@ -24,7 +24,9 @@ fn help_lists_the_subcommands() {
     assert!(ok);
     // Each subcommand is a line of its own in the Commands list ("envs" in the about line
     // must not stand in for "env").
-    for sub in ["plugins", "env", "train", "pretrain", "plot"] {
+    for sub in [
+        "plugins", "env", "train", "pretrain", "finetune", "plot", "agent",
+    ] {
         assert!(
             out.lines()
                 .any(|l| l.split_whitespace().next() == Some(sub)),
@@ -175,4 +177,39 @@ fn env_run_reports_returns_and_config_errors() {
         err.contains("RV_ERR_CONFIG") && err.contains("unknown field `image_sise`"),
         "{err}"
     );
+}
+
+#[test]
+fn agent_run_serves_a_checkpoint_through_the_step_api_with_each_planner() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    train_tiny(&run, "tiny");
+    let run = run.to_str().unwrap();
+    let (ok, out, err) = reverie(&[
+        "agent",
+        "run",
+        run,
+        "--planner",
+        "actor,dyna_mpc",
+        "--planner-config",
+        "samples = 64",
+        "--episodes",
+        "2",
+        "--budget-ms",
+        "500",
+    ]);
+    assert!(ok, "{err}");
+    let lines: Vec<&str> = out.lines().collect();
+    assert_eq!(lines.len(), 2, "{out}");
+    for (line, planner) in lines.iter().zip(["actor", "dyna_mpc"]) {
+        assert!(
+            line.starts_with(&format!(
+                "org.reverie.planner.{planner} on org.reverie.env.pointmass: return "
+            )) && line.contains("over 2 episodes")
+                && line.contains("ms p99 (200 steps)"),
+            "{line}"
+        );
+    }
+    let (ok, _, err) = reverie(&["agent", "run", run, "--planner", "nonesuch"]);
+    assert!(!ok && err.contains("org.reverie.planner.nonesuch"), "{err}");
 }

@@ -1,5 +1,6 @@
 //! The `reverie` command line: one file per subcommand group.
 
+mod agent;
 mod env;
 mod plugins;
 mod train;
@@ -35,6 +36,9 @@ enum Command {
     Finetune(train::FinetuneArgs),
     /// Draw a run's learning curves to PNG.
     Plot(train::PlotArgs),
+    /// Serve a trained checkpoint through the step API.
+    #[command(subcommand)]
+    Agent(agent::AgentCommand),
 }
 
 impl Cli {
@@ -56,6 +60,7 @@ pub fn main() -> ExitCode {
         Command::Pretrain(a) => train::pretrain(&cli, a),
         Command::Finetune(a) => train::finetune(&cli, a),
         Command::Plot(a) => train::plot(a),
+        Command::Agent(c) => agent::run(&cli, c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
