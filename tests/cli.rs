@@ -213,3 +213,40 @@ fn agent_run_serves_a_checkpoint_through_the_step_api_with_each_planner() {
     let (ok, _, err) = reverie(&["agent", "run", run, "--planner", "nonesuch"]);
     assert!(!ok && err.contains("org.reverie.planner.nonesuch"), "{err}");
 }
+
+#[test]
+fn out_of_range_settings_are_refused_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    for (set, says) in [
+        (
+            "train.batch_length=0",
+            "train.batch_length = 0: must be at least 2 (from --set train.batch_length=0)",
+        ),
+        (
+            "agent.behavior.discount=1.5",
+            "agent.behavior.discount = 1.5: must be in (0, 1]",
+        ),
+        (
+            "replay.minlen=500",
+            "replay.minlen = 500: episodes of org.reverie.env.pointmass hold 101 steps",
+        ),
+    ] {
+        let run = dir.path().join(set.replace(['.', '='], "_"));
+        let (ok, _, err) = reverie(&[
+            "train",
+            "--preset",
+            "tiny",
+            "--env",
+            "pointmass",
+            "--frames",
+            "100",
+            "--quiet",
+            "--run",
+            run.to_str().unwrap(),
+            "--set",
+            set,
+        ]);
+        assert!(!ok && err.contains(says), "{set}: {err}");
+        assert!(!run.join("ckpt").exists(), "{set}: the run started");
+    }
+}

@@ -292,6 +292,19 @@ fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) 
     if let Some(f) = a.frames {
         cfg.train.num_train_frames = f;
     }
+    if let Err(e) = cfg.validate() {
+        let given = a
+            .set
+            .iter()
+            .find(|s| s.split('=').next().map(str::trim) == Some(&e.key));
+        match given {
+            Some(s) => bail!("{e} (from --set {s})"),
+            None => bail!(
+                "{e} (from the preset or the stored config; override it with --set {}=...)",
+                e.key
+            ),
+        }
+    }
     std::fs::create_dir_all(&dir)?;
     std::fs::write(dir.join("config.resolved.toml"), toml::to_string(&cfg)?)?;
     // A process-wide malloc setting: right for this training process, not for a library host.

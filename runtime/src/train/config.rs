@@ -330,3 +330,247 @@ mod tests {
         );
     }
 }
+
+/// A config value out of its range: the dotted key, its value and what is allowed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    pub key: String,
+    pub value: String,
+    pub allowed: String,
+}
+
+impl std::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} = {}: {}", self.key, self.value, self.allowed)
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// Collects range checks; the first failure is the error.
+struct Checks(Option<ConfigError>);
+
+impl Checks {
+    fn that(&mut self, ok: bool, key: &str, value: impl std::fmt::Display, allowed: &str) {
+        if !ok && self.0.is_none() {
+            self.0 = Some(ConfigError {
+                key: key.into(),
+                value: value.to_string(),
+                allowed: allowed.into(),
+            });
+        }
+    }
+    fn at_least(&mut self, key: &str, v: u64, min: u64) {
+        self.that(v >= min, key, v, &format!("must be at least {min}"));
+    }
+    /// `v` finite within [lo, hi] (`open_lo`: lo excluded).
+    fn within(&mut self, key: &str, v: f64, lo: f64, hi: f64, open_lo: bool) {
+        let ok = v.is_finite() && (if open_lo { v > lo } else { v >= lo }) && v <= hi;
+        let range = match (open_lo, hi.is_infinite()) {
+            (true, true) => format!("must be a finite number above {lo}"),
+            (false, true) => format!("must be a finite number of at least {lo}"),
+            (true, false) => format!("must be in ({lo}, {hi}]"),
+            (false, false) => format!("must be in [{lo}, {hi}]"),
+        };
+        self.that(ok, key, v, &range);
+    }
+    fn adam(&mut self, key: &str, o: &reverie_nn::AdamConfig) {
+        let inf = f64::INFINITY;
+        self.within(&format!("{key}.lr"), o.lr, 0.0, inf, true);
+        self.within(&format!("{key}.eps"), o.eps, 0.0, inf, true);
+        self.within(&format!("{key}.clip"), o.clip, 0.0, inf, false);
+        self.within(&format!("{key}.wd"), o.wd, 0.0, 1.0, false);
+        for (k, v) in [("beta1", o.beta1), ("beta2", o.beta2)] {
+            let ok = v.is_finite() && (0.0..1.0).contains(&v);
+            self.that(ok, &format!("{key}.{k}"), v, "must be in [0, 1)");
+        }
+    }
+    fn mlp(&mut self, key: &str, m: &crate::model::MlpConfig) {
+        self.at_least(&format!("{key}.layers"), m.layers as u64, 1);
+        self.at_least(&format!("{key}.units"), m.units as u64, 1);
+    }
+}
+
+impl Config {
+    /// Checks every numeric setting against its range before anything is built, so a bad value
+    /// is named by its key rather than failing (or panicking) deep inside a run. Sizes that
+    /// depend on the env (frame size, episode length) are checked when the env is known.
+    pub fn validate(&self) -> std::result::Result<(), ConfigError> {
+        let mut c = Checks(None);
+        let inf = f64::INFINITY;
+        let t = &self.train;
+        c.at_least("train.num_train_frames", t.num_train_frames, 1);
+        c.at_least("train.train_every_frames", t.train_every_frames, 1);
+        c.at_least("train.batch_size", t.batch_size as u64, 1);
+        c.at_least("train.batch_length", t.batch_length as u64, 2);
+        c.at_least("train.log_every_updates", t.log_every_updates, 1);
+        c.at_least("train.max_skipped_updates", t.max_skipped_updates, 1);
+        c.at_least("replay.minlen", self.replay.minlen as u64, 1);
+        c.that(
+            self.replay.capacity >= t.batch_length,
+            "replay.capacity",
+            self.replay.capacity,
+            &format!(
+                "must hold at least one sequence (train.batch_length = {})",
+                t.batch_length
+            ),
+        );
+        let m = &self.agent.model;
+        for (k, v) in [
+            ("deter", m.rssm.deter),
+            ("hidden", m.rssm.hidden),
+            ("stoch", m.rssm.stoch),
+            ("discrete", m.rssm.discrete),
+        ] {
+            c.at_least(&format!("agent.model.rssm.{k}"), v as u64, 1);
+        }
+        c.within("agent.model.rssm.ln_eps", m.rssm.ln_eps, 0.0, inf, true);
+        for (part, depth, layers, units) in [
+            (
+                "encoder",
+                m.encoder.cnn_depth,
+                m.encoder.mlp_layers,
+                m.encoder.mlp_units,
+            ),
+            (
+                "decoder",
+                m.decoder.cnn_depth,
+                m.decoder.mlp_layers,
+                m.decoder.mlp_units,
+            ),
+        ] {
+            c.at_least(&format!("agent.model.{part}.cnn_depth"), depth as u64, 1);
+            c.at_least(&format!("agent.model.{part}.mlp_layers"), layers as u64, 1);
+            c.at_least(&format!("agent.model.{part}.mlp_units"), units as u64, 1);
+        }
+        c.mlp("agent.model.reward_head", &m.reward_head);
+        c.within("agent.model.kl.free", m.kl.free, 0.0, inf, false);
+        c.within("agent.model.kl.balance", m.kl.balance, 0.0, 1.0, false);
+        for (k, v) in [
+            ("kl", m.loss_scales.kl),
+            ("obs", m.loss_scales.obs),
+            ("reward", m.loss_scales.reward),
+        ] {
+            c.within(&format!("agent.model.loss_scales.{k}"), v, 0.0, inf, false);
+        }
+        c.adam("agent.model.opt", &m.opt);
+        let b = &self.agent.behavior;
+        c.mlp("agent.behavior.actor", &b.actor);
+        c.mlp("agent.behavior.critic", &b.critic);
+        c.within(
+            "agent.behavior.actor_min_std",
+            b.actor_min_std,
+            0.0,
+            inf,
+            false,
+        );
+        c.within("agent.behavior.actor_ent", b.actor_ent, 0.0, inf, false);
+        c.at_least("agent.behavior.imag_horizon", b.imag_horizon as u64, 2);
+        c.within("agent.behavior.discount", b.discount, 0.0, 1.0, true);
+        c.within(
+            "agent.behavior.discount_lambda",
+            b.discount_lambda,
+            0.0,
+            1.0,
+            false,
+        );
+        c.at_least("agent.behavior.slow_target_update", b.slow_target_update, 1);
+        let rn = &b.reward_norm;
+        c.within(
+            "agent.behavior.reward_norm.momentum",
+            rn.momentum,
+            0.0,
+            1.0,
+            false,
+        );
+        c.within("agent.behavior.reward_norm.scale", rn.scale, 0.0, inf, true);
+        c.within("agent.behavior.reward_norm.eps", rn.eps, 0.0, inf, true);
+        c.adam("agent.behavior.actor_opt", &b.actor_opt);
+        c.adam("agent.behavior.critic_opt", &b.critic_opt);
+        if let Some(e) = &self.explore {
+            c.at_least("explore.context_every_steps", e.context_every_steps, 1);
+        }
+        c.0.map_or(Ok(()), Err)
+    }
+}
+
+#[cfg(test)]
+mod validate_tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_is_valid() {
+        for (name, _) in PRESETS {
+            Config::preset(name).unwrap().validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn out_of_range_values_are_named_with_their_range() {
+        let cases: &[(&str, &str, &str)] = &[
+            (
+                "[train]\nbatch_length = 0",
+                "train.batch_length = 0",
+                "at least 2",
+            ),
+            (
+                "[train]\nbatch_size = 0",
+                "train.batch_size = 0",
+                "at least 1",
+            ),
+            (
+                "[agent.model.rssm]\nstoch = 0",
+                "agent.model.rssm.stoch = 0",
+                "at least 1",
+            ),
+            (
+                "[agent.model.encoder]\nmlp_layers = 0",
+                "agent.model.encoder.mlp_layers = 0",
+                "at least 1",
+            ),
+            (
+                "[agent.behavior]\nimag_horizon = 1",
+                "agent.behavior.imag_horizon = 1",
+                "at least 2",
+            ),
+            (
+                "[agent.model.opt]\nlr = -1.0",
+                "agent.model.opt.lr = -1",
+                "above 0",
+            ),
+            (
+                "[agent.model.opt]\nlr = nan",
+                "agent.model.opt.lr = NaN",
+                "finite",
+            ),
+            (
+                "[agent.model.kl]\nbalance = 2.0",
+                "agent.model.kl.balance = 2",
+                "[0, 1]",
+            ),
+            (
+                "[agent.behavior]\ndiscount = 1.5",
+                "agent.behavior.discount = 1.5",
+                "(0, 1]",
+            ),
+            (
+                "[agent.behavior.actor_opt]\nbeta2 = 1.0",
+                "agent.behavior.actor_opt.beta2 = 1",
+                "[0, 1)",
+            ),
+            (
+                "[replay]\ncapacity = 10",
+                "replay.capacity = 10",
+                "one sequence",
+            ),
+        ];
+        for (toml, named, range) in cases {
+            let e = Config::from_toml(toml)
+                .unwrap()
+                .validate()
+                .unwrap_err()
+                .to_string();
+            assert!(e.starts_with(named) && e.contains(range), "{toml}: {e}");
+        }
+    }
+}

@@ -220,12 +220,28 @@ const SNAPSHOTS: &str = "snapshots";
 impl Trainer {
     /// A new run in `opts.dir` (which must not hold a run yet), or a resumed one.
     pub fn new(cfg: Config, registry: Registry, opts: &RunOptions) -> Result<Self> {
+        cfg.validate()?;
         let dir = opts.dir.clone();
         std::fs::create_dir_all(&dir)?;
         let (env_id, env_cfg) = cfg.env_plugin()?;
         let env = registry
             .env(&env_id, &env_cfg)
             .with_context(|| format!("creating env {env_id}"))?;
+        // An episode holds max_steps + 1 observations; shorter ones are never sampled.
+        let max_steps = env.spec().max_steps as usize;
+        for (key, v) in [
+            ("replay.minlen", cfg.replay.minlen),
+            ("train.batch_length", cfg.train.batch_length),
+        ] {
+            if max_steps > 0 && v > max_steps + 1 {
+                bail!(
+                    "{key} = {v}: episodes of {env_id} hold {} steps, so no sequence could be \
+                     sampled and nothing would train; set it to at most {}",
+                    max_steps + 1,
+                    max_steps + 1
+                );
+            }
+        }
         let space = obs_space(&cfg, &env)?;
         let action_dim = env.spec().action_dim as usize;
         let action_repeat = env.spec().action_repeat.max(1) as u64;
