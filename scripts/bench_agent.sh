@@ -5,7 +5,8 @@
 # Usage: scripts/bench_agent.sh [out.jsonl]   (needs .venv-bench with torch)
 # Env: THREADS="1 2", PRESETS="cpu urlb-pixels", PLANNERS="actor dyna_mpc mppi", STEPS=5
 #      (planners; the actor takes 10x), WARMUP=2, BUDGET_cpu=250 / BUDGET_urlb=1500 (ms, dyna-mpc,
-#      about three iterations of each preset's model), BATCH=8.
+#      about two iterations of each preset's model), BATCH=8, SKIP_BF16="urlb-pixels_mppi" (autocast-bf16
+#      runs skipped: that one takes minutes a step).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
@@ -32,6 +33,7 @@ for th in ${THREADS:-1 2}; do
       RAYON_NUM_THREADS=$th CANDLE_NUM_THREADS=$th "$exe" --preset "$preset" --planners "$p" \
         --steps "$steps" --warmup "$warm" --batch 1 | tee -a "$out"
       for bf in 0 1; do
+        case " ${SKIP_BF16-urlb-pixels_mppi} " in *" ${preset}_$p "*) [ "$bf" = 1 ] && continue ;; esac
         OMP_NUM_THREADS=$th "$py" scripts/bench_agent.py --preset "$preset" --planner "$p" $(shapes "$preset") \
           --steps "$n" --warmup "$warm" --threads "$th" --bf16 "$bf" | tee -a "$out"
       done

@@ -10,9 +10,19 @@ cargo fmt --all -- --check
 cargo clippy --workspace --all-targets -- -D warnings
 # Plugin libraries (cdylibs) must exist before the integration tests load them. Building the test
 # targets in the same command unifies dev-dependency features once, so `cargo test` rebuilds nothing.
-cargo build --workspace --lib --bins --tests
-cargo test --workspace
+out=${CARGO_TARGET_DIR:-target}
+cargo build --workspace --lib --bins --tests --message-format=json-render-diagnostics > "$out/build.jsonl"
+# The pixel smoke test trains for ~20 minutes: it runs on one thread beside the other tests
+# instead of after them (its own binary, so it shares no thread pool with them).
+pixels=$(grep -o '"executable":"[^"]*/train_smoke_pixels-[^"]*"' "$out/build.jsonl" | tail -1 | cut -d'"' -f4)
+RAYON_NUM_THREADS=1 CANDLE_NUM_THREADS=1 "$pixels" > "$out/pixel-smoke.log" 2>&1 &
+smoke=$!
+cargo test --workspace -- --skip tiny_pixels_preset_learns_pointmass_from_pixels
 # The candle reference path behind the fused kernels stays checked against the PyTorch fixtures
 # (the tests of reference_fixtures.rs, by name: `-p`/`--test` would resolve other features and
 # rebuild candle).
 REVERIE_KERNELS=0 cargo test --workspace -- matches_torch
+status=0
+wait "$smoke" || status=$?
+cat "$out/pixel-smoke.log"
+exit "$status"
