@@ -228,7 +228,7 @@ pub struct Agent {
 
 /// The agent file a path names: the file itself, a checkpoint folder, or a run folder (its
 /// newest checkpoint).
-fn resolve_checkpoint(path: &Path) -> Result<PathBuf, AgentError> {
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf, AgentError> {
     let ck = |m: String| error(AgentErrorKind::Checkpoint, m);
     if path.is_file() {
         return Ok(path.to_path_buf());

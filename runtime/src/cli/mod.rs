@@ -1,6 +1,7 @@
 //! The `reverie` command line: one file per subcommand group.
 
 mod agent;
+mod bundle;
 mod env;
 mod plugins;
 mod train;
@@ -39,6 +40,8 @@ enum Command {
     /// Serve a trained checkpoint through the step API.
     #[command(subcommand)]
     Agent(agent::AgentCommand),
+    /// Write a relocatable folder for a host project: C headers, libreverie_c, plugins, checkpoint.
+    Bundle(bundle::BundleArgs),
 }
 
 impl Cli {
@@ -61,6 +64,7 @@ pub fn main() -> ExitCode {
         Command::Finetune(a) => train::finetune(&cli, a),
         Command::Plot(a) => train::plot(a),
         Command::Agent(c) => agent::run(&cli, c),
+        Command::Bundle(a) => bundle::run(&cli, a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

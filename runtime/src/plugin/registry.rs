@@ -12,7 +12,9 @@ pub const PLUGIN_PATH_VAR: &str = "REVERIE_PLUGIN_PATH";
 
 /// The default search path: `REVERIE_PLUGIN_PATH`, then the running executable's folder, and that
 /// folder's parent when it is cargo's `deps/` or `examples/` (so tests and benches find the
-/// workspace's plugins).
+/// workspace's plugins), then the folder of the shared object holding this code and its sibling
+/// `../plugins` (so a C host linked with `libreverie_c.so` finds the plugins of a bundle laid out
+/// as `lib/` and `plugins/`, wherever it is moved). A folder already listed is not repeated.
 pub fn default_search_path() -> Vec<PathBuf> {
     let mut dirs: Vec<PathBuf> = std::env::var_os(PLUGIN_PATH_VAR)
         .map(|v| {
@@ -36,7 +38,34 @@ pub fn default_search_path() -> Vec<PathBuf> {
         }
         dirs.push(exe_dir);
     }
+    if let Some(lib_dir) = runtime_object().and_then(|o| o.parent().map(Path::to_path_buf)) {
+        let plugins = lib_dir.parent().map(|up| up.join("plugins"));
+        for dir in std::iter::once(lib_dir).chain(plugins) {
+            if !dirs.contains(&dir) {
+                dirs.push(dir);
+            }
+        }
+    }
     dirs
+}
+
+/// The file of the loaded object (the executable or a shared library such as `libreverie_c.so`)
+/// that holds the runtime's code: the mapping of `/proc/self/maps` containing this function's
+/// address. `None` where there is no `/proc` (not Linux).
+fn runtime_object() -> Option<PathBuf> {
+    let addr = runtime_object as fn() -> Option<PathBuf> as usize;
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    maps.lines().find_map(|line| {
+        // `start-end perms offset dev inode path`, the path padded with spaces.
+        let mut fields = line.splitn(6, ' ');
+        let (start, end) = fields.next()?.split_once('-')?;
+        let (start, end) = (
+            usize::from_str_radix(start, 16).ok()?,
+            usize::from_str_radix(end, 16).ok()?,
+        );
+        let path = fields.nth(4)?.trim_start();
+        (start <= addr && addr < end && path.starts_with('/')).then(|| PathBuf::from(path))
+    })
 }
 
 /// One plugin found through a manifest, before its library is loaded.
