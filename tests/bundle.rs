@@ -198,6 +198,26 @@ fn a_dmc_checkpoint_brings_the_dmc_plugin_and_libmujoco() {
     let readme = std::fs::read_to_string(b.join("README.txt")).unwrap();
     assert!(readme.contains("org.reverie.env.dmc"), "{readme}");
     assert!(readme.contains("libmujoco.so.3.17.0"), "{readme}");
+    assert!(
+        !text(&out.stderr).contains("warning"),
+        "{}",
+        text(&out.stderr)
+    );
+    // Moved, the plugin still resolves libmujoco beside it, with no library path set.
+    let moved = root.path().join("moved");
+    std::fs::rename(&b, &moved).unwrap();
+    let plugin = moved.join("plugins/libreverie_env_dmc.so");
+    let ldd = Command::new("ldd")
+        .arg(&plugin)
+        .env_remove("LD_LIBRARY_PATH")
+        .output()
+        .expect("run ldd");
+    let libs = text(&ldd.stdout);
+    let want = format!(
+        "libmujoco.so.3.17.0 => {}",
+        moved.join("plugins/libmujoco.so.3.17.0").display()
+    );
+    assert!(libs.contains(&want), "{libs}");
 }
 
 #[test]

@@ -7,6 +7,9 @@ use std::path::PathBuf;
 fn main() {
     // plugin.toml beside the built library, so hosts list the plugin without loading it.
     reverie_sdk::build::install_manifest();
+    // Also look beside the plugin itself, where a `reverie bundle` puts libmujoco (the workspace's
+    // rpath, in .cargo/config.toml, points into third_party/ of the source tree).
+    println!("cargo::rustc-cdylib-link-arg=-Wl,-rpath,$ORIGIN");
     const LIB: &str = "libmujoco.so.3.17.0";
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     let dir = std::env::var("MUJOCO_DYNAMIC_LINK_DIR").unwrap_or_else(|_| {
