@@ -367,7 +367,7 @@ fn bad_checkpoints_options_observations_and_states_are_refused_by_name() {
     x[2] = f32::NAN;
     let e = agent.step(Observation::State(&x)).unwrap_err();
     assert!(
-        e.kind == AgentErrorKind::Observation
+        e.kind == AgentErrorKind::NonFinite
             && e.message.contains("observation.state[2] of env 0 is NaN"),
         "{e}"
     );

@@ -123,8 +123,10 @@ pub struct AgentSpec {
 pub enum AgentErrorKind {
     /// The checkpoint is missing, unreadable, of another format, or does not build a model.
     Checkpoint,
-    /// An observation of the wrong kind or size, or not finite.
+    /// An observation of the wrong kind or size.
     Observation,
+    /// An observation value that is NaN or infinite.
+    NonFinite,
     /// Another argument is invalid (options, a slot index).
     Argument,
     /// An [`AgentState`] that does not fit this agent.
@@ -483,12 +485,15 @@ impl Agent {
                     )));
                 }
                 if let Some(i) = x.iter().position(|v| !v.is_finite()) {
-                    return Err(bad(format!(
-                        "observation.state[{}] of env {} is {}: observations must be finite",
-                        i % dim,
-                        i / dim,
-                        x[i]
-                    )));
+                    return Err(error(
+                        AgentErrorKind::NonFinite,
+                        format!(
+                            "observation.state[{}] of env {} is {}: observations must be finite",
+                            i % dim,
+                            i / dim,
+                            x[i]
+                        ),
+                    ));
                 }
             }
             (space, Observation::State(_)) => {

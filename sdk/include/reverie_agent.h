@@ -138,7 +138,8 @@ rv_status rv_agent_reset(rv_agent_t h);
 rv_status rv_agent_reset_slot(rv_agent_t h, uint32_t i);
 
 // One step of a batch-1 agent: writes action_dim floats to out_action (action_capacity floats).
-// A wrong-sized, NULL or non-finite observation is RV_ERR_INVALID_ARGUMENT naming the field.
+// A wrong-sized or NULL observation is RV_ERR_INVALID_ARGUMENT, a NaN or infinite value
+// RV_ERR_NON_FINITE, each naming the field.
 // [agent-serial]
 rv_status rv_agent_step(rv_agent_t h, const struct rv_agent_obs_t *obs, float *out_action, size_t action_capacity);
 

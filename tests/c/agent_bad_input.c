@@ -165,10 +165,10 @@ static void state_agent_cases(const char *run) {
   check("step_short_state", rv_agent_step(h, &short_state, a, 2), RV_ERR_INVALID_ARGUMENT, h,
         "state", "5");
   s[3] = NAN;
-  check("step_nan_state", rv_agent_step(h, &obs, a, 2), RV_ERR_INVALID_ARGUMENT, h, "state[3]",
+  check("step_nan_state", rv_agent_step(h, &obs, a, 2), RV_ERR_NON_FINITE, h, "state[3]",
         "NaN");
   s[3] = INFINITY;
-  check("step_inf_state", rv_agent_step(h, &obs, a, 2), RV_ERR_INVALID_ARGUMENT, h, "state[3]",
+  check("step_inf_state", rv_agent_step(h, &obs, a, 2), RV_ERR_NON_FINITE, h, "state[3]",
         NULL);
   s[3] = 0.0f;
   check("step_batch_wrong_n", rv_agent_step_batch(h, &obs, 2, a, 2), RV_ERR_INVALID_ARGUMENT, h,

@@ -25,8 +25,8 @@ use std::sync::{Arc, Mutex, MutexGuard, PoisonError, TryLockError};
 use reverie::model::ObsSpace;
 use reverie::{Agent, AgentError, AgentErrorKind, AgentOptions, AgentState, Observation};
 use reverie_sdk::abi::{
-    RvStatus, RV_ERR_CONFIG, RV_ERR_INTERNAL, RV_ERR_INVALID_ARGUMENT, RV_ERR_IO, RV_ERR_PANIC,
-    RV_ERR_STATE, RV_OK,
+    RvStatus, RV_ERR_CONFIG, RV_ERR_INTERNAL, RV_ERR_INVALID_ARGUMENT, RV_ERR_IO,
+    RV_ERR_NON_FINITE, RV_ERR_PANIC, RV_ERR_STATE, RV_OK,
 };
 
 /// An open agent: a generation-checked handle, `(generation << 32) | slot`; 0 is never valid.
@@ -148,6 +148,7 @@ impl From<AgentError> for Failure {
         let status = match e.kind {
             AgentErrorKind::Checkpoint => RV_ERR_IO,
             AgentErrorKind::Observation | AgentErrorKind::Argument => RV_ERR_INVALID_ARGUMENT,
+            AgentErrorKind::NonFinite => RV_ERR_NON_FINITE,
             AgentErrorKind::State => RV_ERR_STATE,
             AgentErrorKind::Plugin | AgentErrorKind::Internal => RV_ERR_INTERNAL,
         };
@@ -720,7 +721,8 @@ unsafe fn step(
 }
 
 /// One step of a batch-1 agent: writes action_dim floats to out_action (action_capacity floats).
-/// A wrong-sized, NULL or non-finite observation is RV_ERR_INVALID_ARGUMENT naming the field.
+/// A wrong-sized or NULL observation is RV_ERR_INVALID_ARGUMENT, a NaN or infinite value
+/// RV_ERR_NON_FINITE, each naming the field.
 /// [agent-serial]
 #[no_mangle]
 pub unsafe extern "C" fn rv_agent_step(
