@@ -107,6 +107,30 @@ fn shims_survive_null_and_malformed_arguments() {
     assert_eq!(st, RV_ERR_CONFIG);
     assert!(inst.is_null(), "out parameter untouched on error");
     assert_eq!(unsafe { CStr::from_ptr(err.as_ptr()) }.to_bytes().len(), 63);
+    // A message of two-byte characters cut at every buffer size stays valid UTF-8.
+    for cap in 1..80 {
+        let mut small = vec![0 as c_char; cap];
+        let st = unsafe {
+            create(
+                core::ptr::null(),
+                c"y = \"\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\u{e9}\"".as_ptr(),
+                &dims,
+                &mut inst,
+                small.as_mut_ptr(),
+                cap,
+            )
+        };
+        assert_eq!(st, RV_ERR_CONFIG);
+        let msg = unsafe { CStr::from_ptr(small.as_ptr()) };
+        assert!(
+            msg.to_str().is_ok(),
+            "cut inside a character at capacity {cap}: {msg:?}"
+        );
+        assert!(
+            msg.to_bytes().len() + 1 >= cap.saturating_sub(1),
+            "cut too short at {cap}"
+        );
+    }
 
     assert_eq!(
         unsafe {

@@ -72,10 +72,16 @@ unsafe fn write_error(error: *mut c_char, capacity: usize, message: &str) {
     if error.is_null() || capacity == 0 {
         return;
     }
-    let bytes = message.as_bytes();
-    let n = bytes.len().min(capacity - 1);
-    core::ptr::copy_nonoverlapping(bytes.as_ptr(), error as *mut u8, n);
-    *error.add(n) = 0;
+    // Cut at a character boundary, so the host always reads valid UTF-8.
+    let mut n = message.len().min(capacity - 1);
+    while !message.is_char_boundary(n) {
+        n -= 1;
+    }
+    // SAFETY: the host's buffer holds `capacity` bytes and n < capacity.
+    unsafe {
+        core::ptr::copy_nonoverlapping(message.as_ptr(), error as *mut u8, n);
+        *error.add(n) = 0;
+    }
 }
 
 /// Creates an instance with `make`, the shared half of every `create` slot.
