@@ -4,11 +4,10 @@
 //! unset, the host in a folder of its own). Plus: a dmc checkpoint's bundle brings libmujoco, and a
 //! missing checkpoint is an error naming it.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use reverie_tests::{build_dir, built_library, train_tiny, workspace};
+use reverie_tests::{build_dir, built_library, host_summary, train_tiny, workspace};
 
 const POINTMASS: &str = "org.reverie.env.pointmass";
 /// The `tiny` preset's env config (configs/).
@@ -127,15 +126,7 @@ fn a_moved_bundle_compiles_a_c_host_with_pkg_config_and_plans_with_its_plugins()
         stderr.contains("planner org.reverie.planner.dyna_mpc"),
         "{stderr}"
     );
-    let summary: HashMap<&str, f64> = stdout
-        .lines()
-        .last()
-        .unwrap()
-        .split_whitespace()
-        .collect::<Vec<_>>()
-        .chunks(2)
-        .map(|kv| (kv[0], kv[1].parse().unwrap()))
-        .collect();
+    let summary = host_summary(&stdout);
     assert_eq!(summary["episodes"], 1.0, "{stdout}");
     let (ret, p50, p99) = (
         summary["return_mean"],

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use reverie::model::ObsSpace;
 use reverie::plugin::{Env, Registry};
 use reverie::{Agent, AgentOptions, Observation};
-use reverie_tests::{build_dir, built_library, train_tiny, workspace};
+use reverie_tests::{build_dir, built_library, host_summary, train_tiny, workspace};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
 const POINTMASS: &str = "org.reverie.env.pointmass";
@@ -102,15 +102,7 @@ fn the_c_host_runs_checkpoints_as_the_rust_api_does() {
         let stdout = String::from_utf8_lossy(&out.stdout);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.success(), "{preset}: {stdout}{stderr}");
-        let summary: HashMap<&str, f64> = stdout
-            .lines()
-            .last()
-            .unwrap()
-            .split_whitespace()
-            .collect::<Vec<_>>()
-            .chunks(2)
-            .map(|kv| (kv[0], kv[1].parse().unwrap()))
-            .collect();
+        let summary = host_summary(&stdout);
         assert_eq!(summary["episodes"], 2.0, "{stdout}");
         let (ret, p50, p99) = (
             summary["return_mean"],

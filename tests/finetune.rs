@@ -11,24 +11,14 @@ use reverie::plugin::Registry;
 use reverie::train::config::FinetuneConfig;
 use reverie::train::metrics::read_series;
 use reverie::train::{Config, RunOptions, Trainer};
-use reverie_tests::build_dir;
+use reverie_tests::{build_dir, SMALL};
 
-/// Settings that keep a tiny run fast in a debug build.
-const SMALL: &[&str] = &[
-    "--quiet",
-    "--set",
-    "train.num_seed_frames=400",
-    "--set",
-    "train.batch_size=4",
-    "--set",
-    "train.batch_length=16",
-    "--set",
-    "replay.minlen=16",
-    "--set",
-    "agent.behavior.imag_horizon=5",
-    "--set",
-    "train.log_every_updates=5",
-];
+/// The shared fast settings, quiet, with metrics every 5 updates.
+fn small() -> Vec<&'static str> {
+    let mut v = vec!["--quiet", "--set", "train.log_every_updates=5"];
+    v.extend(SMALL);
+    v
+}
 
 fn reverie(args: &[&str]) -> (bool, String) {
     let out = Command::new(build_dir().join("reverie"))
@@ -63,7 +53,7 @@ fn snapshot(root: &Path) -> PathBuf {
         "--set",
         "explore.config=\"layers = 2\\nunits = 32\"",
     ];
-    args.extend(SMALL);
+    args.extend(small());
     let (ok, err) = reverie(&args);
     assert!(ok, "{err}");
     let snaps: Vec<_> = std::fs::read_dir(run.join("snapshots"))
@@ -96,7 +86,7 @@ fn finetune(snap: Option<&Path>, run: &Path, extra: &[&str]) -> (bool, String) {
         "--set",
         "train.num_eval_episodes=2",
     ]);
-    args.extend(SMALL);
+    args.extend(small());
     args.extend(extra);
     reverie(&args)
 }

@@ -17,7 +17,7 @@ use reverie::train::explore::{resolve, ExplorerHost};
 use reverie::train::metrics::read_series;
 use reverie::train::{Config, RunOptions, Trainer};
 use reverie_nn::Rng;
-use reverie_tests::{build_dir, built_library, compile_c, install_c_example};
+use reverie_tests::{build_dir, built_library, compile_c, install_c_example, SMALL};
 
 const FEATNORM: &str = "org.reverie.example.c.featnorm";
 
@@ -250,7 +250,7 @@ fn a_c_explorer_pretrains_through_the_command_with_snapshots() {
     let lib = install_c_example("explorer_featnorm", plugins.path());
     let run = tempfile::tempdir().unwrap();
     let dir = run.path().join("p");
-    let common = [
+    let mut common = vec![
         "--preset",
         "tiny",
         "--env",
@@ -259,18 +259,9 @@ fn a_c_explorer_pretrains_through_the_command_with_snapshots() {
         "--frames",
         "1000",
         "--set",
-        "train.num_seed_frames=400",
-        "--set",
-        "train.batch_size=4",
-        "--set",
-        "train.batch_length=16",
-        "--set",
-        "replay.minlen=16",
-        "--set",
-        "agent.behavior.imag_horizon=5",
-        "--set",
         "explore.snapshots=[600]",
     ];
+    common.extend(SMALL);
     // By library path: the folder needs no registration.
     let mut args = vec!["pretrain", "--explorer", lib.to_str().unwrap(), "--run"];
     args.push(dir.to_str().unwrap());

@@ -71,6 +71,21 @@ pub fn install_c_example(stem: &str, dir: &Path) -> PathBuf {
     lib
 }
 
+/// Settings that keep a tiny run fast in a debug build: updates from frame 400 on batches of
+/// 4 × 16, imagination of 5 steps.
+pub const SMALL: &[&str] = &[
+    "--set",
+    "train.num_seed_frames=400",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.batch_length=16",
+    "--set",
+    "replay.minlen=16",
+    "--set",
+    "agent.behavior.imag_horizon=5",
+];
+
 /// Trains a tiny agent with the built `reverie` binary: 600 frames of `preset` (`tiny`: states,
 /// `tiny-pixels`: 32×32 frames) on the point mass, updates from frame 400, into the run folder
 /// `run`; returns the newest checkpoint's agent file.
@@ -79,20 +94,8 @@ pub fn train_tiny(run: &Path, preset: &str) -> PathBuf {
         .args(["train", "--quiet", "--preset", preset, "--env", "pointmass"])
         .args(["--frames", "600", "--run"])
         .arg(run)
-        .args([
-            "--set",
-            "train.num_seed_frames=400",
-            "--set",
-            "train.batch_size=4",
-            "--set",
-            "train.batch_length=16",
-            "--set",
-            "replay.minlen=16",
-            "--set",
-            "agent.behavior.imag_horizon=5",
-            "--set",
-            "train.eval_every_frames=0",
-        ])
+        .args(SMALL)
+        .args(["--set", "train.eval_every_frames=0"])
         .env("RAYON_NUM_THREADS", "1")
         .output()
         .expect("run reverie");
@@ -105,4 +108,15 @@ pub fn train_tiny(run: &Path, preset: &str) -> PathBuf {
     run.join("ckpt")
         .join(latest.trim())
         .join("agent.safetensors")
+}
+
+/// The last line of `examples/c/host.c`'s output (`episodes N return_mean R step_ms_p50 X
+/// step_ms_p99 Y`) as key → value.
+pub fn host_summary(stdout: &str) -> std::collections::HashMap<String, f64> {
+    let last = stdout.lines().last().expect("host.c printed nothing");
+    last.split_whitespace()
+        .collect::<Vec<_>>()
+        .chunks(2)
+        .map(|kv| (kv[0].to_string(), kv[1].parse().expect("a number")))
+        .collect()
 }

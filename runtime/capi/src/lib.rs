@@ -434,22 +434,6 @@ unsafe fn out_floats<'a>(
     Ok(unsafe { std::slice::from_raw_parts_mut(p, capacity) })
 }
 
-/// Writes `message` into a caller buffer of `capacity` bytes, cut at a character boundary.
-unsafe fn write_error(error: *mut c_char, capacity: usize, message: &str) {
-    if error.is_null() || capacity == 0 {
-        return;
-    }
-    let mut n = message.len().min(capacity - 1);
-    while !message.is_char_boundary(n) {
-        n -= 1;
-    }
-    // SAFETY: the caller owns `capacity` bytes at `error`; n + 1 <= capacity.
-    unsafe {
-        core::ptr::copy_nonoverlapping(message.as_ptr(), error.cast::<u8>(), n);
-        *error.add(n) = 0;
-    }
-}
-
 fn dim(v: usize, what: &str) -> Result<u32, Failure> {
     u32::try_from(v).map_err(|_| {
         Failure::new(
@@ -644,7 +628,7 @@ pub unsafe extern "C" fn rv_agent_open(
         Err(p) => panicked(F, &*p),
     };
     // SAFETY: NULL or a caller buffer of error_capacity bytes (header).
-    unsafe { write_error(error, error_capacity, &f.message) };
+    unsafe { reverie_sdk::author::write_error(error, error_capacity, &f.message) };
     record(None, f)
 }
 

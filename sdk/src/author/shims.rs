@@ -68,7 +68,12 @@ unsafe fn with_instance<T>(
     }
 }
 
-unsafe fn write_error(error: *mut c_char, capacity: usize, message: &str) {
+/// Writes `message` NUL-terminated into a host's error buffer of `capacity` bytes (the
+/// `create` convention), cut at a character boundary; a NULL buffer or 0 capacity writes nothing.
+///
+/// # Safety
+/// `error` is NULL or points to `capacity` writable bytes.
+pub unsafe fn write_error(error: *mut c_char, capacity: usize, message: &str) {
     if error.is_null() || capacity == 0 {
         return;
     }
