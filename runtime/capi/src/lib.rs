@@ -271,16 +271,6 @@ impl Table {
     }
 }
 
-fn panic_message(p: &(dyn Any + Send)) -> String {
-    if let Some(s) = p.downcast_ref::<&str>() {
-        (*s).to_string()
-    } else if let Some(s) = p.downcast_ref::<String>() {
-        s.clone()
-    } else {
-        "non-string panic payload".to_string()
-    }
-}
-
 fn to_cstring(s: &str) -> CString {
     CString::new(s.replace('\0', "\\0")).unwrap_or_default()
 }
@@ -298,7 +288,10 @@ fn record(entry: Option<&Entry>, f: Failure) -> RvStatus {
 fn panicked(func: &str, p: &(dyn Any + Send)) -> Failure {
     Failure::new(
         RV_ERR_PANIC,
-        format!("{func}: reverie panicked: {}", panic_message(p)),
+        format!(
+            "{func}: reverie panicked: {}",
+            reverie_sdk::author::panic_message(p)
+        ),
     )
 }
 

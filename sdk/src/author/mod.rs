@@ -8,7 +8,7 @@
 mod shims;
 mod tensor;
 
-pub use shims::{entry_for, write_error, Decl, Entry};
+pub use shims::{entry_for, panic_message, write_error, Decl, Entry};
 pub use tensor::{Inputs, OutTensor, TensorData, TensorRef};
 
 use crate::abi::*;

@@ -19,7 +19,8 @@ struct Instance<T> {
     poisoned: bool,
 }
 
-fn panic_message(p: &(dyn Any + Send)) -> String {
+/// The text of a caught panic's payload.
+pub fn panic_message(p: &(dyn Any + Send)) -> String {
     if let Some(s) = p.downcast_ref::<&str>() {
         (*s).to_string()
     } else if let Some(s) = p.downcast_ref::<String>() {
