@@ -20,4 +20,4 @@ if [ -f "$run/ckpt/LATEST" ]; then resume=--resume; else resume=; fi
 "$reverie" plot "$run" -o "$run/curves.png"
 echo "learning curves: $run/curves.png"
 # The trained checkpoint served through the step API, as a host application runs it.
-"$reverie" agent run "$run" --planner actor,dyna_mpc,mppi --episodes 2
+"$reverie" agent run "$run" --planner actor,dyna_mpc,mppi --episodes 1
