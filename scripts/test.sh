@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The test command (README, .ci/run): set-up, formatting, lints, a build of every crate and
-# plugin, then every test. Run from anywhere; takes about 10-20 minutes from a cold target/.
+# plugin, then every test. Run from anywhere; a fresh clone took 55 minutes on a loaded 2-vCPU machine.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$root"
