@@ -105,8 +105,10 @@ pub struct AgentSpec {
     /// Per-dimension action bounds (envs take actions normalised to [−1, 1]).
     pub action_low: Vec<f32>,
     pub action_high: Vec<f32>,
-    /// The env plugin the checkpoint was trained on, and its task if it has one.
+    /// The env plugin the checkpoint was trained on, its config TOML as trained (seed included),
+    /// and its task if it has one.
     pub env: String,
+    pub env_config: String,
     pub task: Option<String>,
     /// The planner in use, and the planner plugins found on the plugin path.
     pub planner: String,
@@ -211,6 +213,18 @@ struct Slot {
     first: bool,
     planner: Option<Planner>,
     rng: Rng,
+}
+
+/// One slot of an [`AgentState`], decoded and checked by `set_state` before anything changes.
+struct SavedSlot {
+    deter: Vec<f32>,
+    /// One-hot, and its class indices (`None`: the all-zero start state).
+    stoch: Vec<f32>,
+    indices: Option<Vec<u32>>,
+    action: Vec<f32>,
+    first: bool,
+    rng: [u64; 4],
+    planner: Option<Vec<u8>>,
 }
 
 /// A checkpoint served through the step API.
@@ -363,10 +377,12 @@ impl Agent {
                     .map_err(|e| error(Argument, format!("options.threads = {n}: {e}")))?,
             ),
         };
-        let task = cfg
+        let env_config = cfg
             .env_plugin()
+            .map_err(|e| ck(format!("{name}: its env config: {e:#}")))?
+            .1;
+        let task = toml::from_str::<toml::Table>(&env_config)
             .ok()
-            .and_then(|(_, c)| toml::from_str::<toml::Table>(&c).ok())
             .and_then(|t| t.get("task").and_then(|v| v.as_str()).map(String::from));
         let input = vec![0f32; obs_len(&obs)];
         Ok(Agent {
@@ -376,6 +392,7 @@ impl Agent {
                 action_low: low,
                 action_high: high,
                 env: meta("env")?.to_string(),
+                env_config,
                 task,
                 planner,
                 planners,
@@ -739,12 +756,20 @@ impl Agent {
                 (Some(_), None) => return Err(bad(format!("no tensor {}", k("planner")))),
                 (None, _) => None,
             };
-            decoded.push((deter, stoch, indices, action, first, words, planner));
+            decoded.push(SavedSlot {
+                deter,
+                stoch,
+                indices,
+                action,
+                first,
+                rng: words,
+                planner,
+            });
         }
         // Planner blobs are checked by their plugins; load them first so a refusal changes no
         // latent (a later slot's refusal may leave earlier planners loaded: say so).
         for (i, d) in decoded.iter().enumerate() {
-            if let (Some(p), Some(blob)) = (&mut self.slots[i].planner, &d.6) {
+            if let (Some(p), Some(blob)) = (&mut self.slots[i].planner, &d.planner) {
                 p.load(blob).map_err(|e| {
                     bad(format!(
                         "slot {i}'s planner refused its blob: {e}{}",
@@ -758,11 +783,18 @@ impl Agent {
             }
         }
         let dev = Device::Cpu;
-        for (slot, (deter, stoch, indices, action, first, words, _)) in
-            self.slots.iter_mut().zip(decoded)
-        {
+        for (slot, saved) in self.slots.iter_mut().zip(decoded) {
+            let SavedSlot {
+                deter,
+                stoch,
+                indices,
+                action,
+                first,
+                rng,
+                planner: _,
+            } = saved;
             slot.first = first;
-            slot.rng = Rng::from_state(words);
+            slot.rng = Rng::from_state(rng);
             match &mut slot.act {
                 ActState::Host(l) => {
                     l.zero_stoch = indices.is_none();

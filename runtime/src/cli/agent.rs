@@ -4,12 +4,11 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Subcommand;
 
 use super::Cli;
 use crate::agent::{Agent, AgentOptions, Observation};
-use crate::train::Config;
 
 #[derive(Subcommand, Debug)]
 pub(super) enum AgentCommand {
@@ -55,11 +54,12 @@ pub(super) fn run(cli: &Cli, cmd: &AgentCommand) -> Result<()> {
         };
         let mut agent = Agent::open(checkpoint, opts)?;
         let spec = agent.spec().clone();
-        let md = crate::checkpoint::read_metadata(&spec.checkpoint)?;
-        let mut cfg: Config = serde_json::from_str(md.get("config").context("no config")?)?;
-        cfg.train.seed = *seed;
-        let (id, env_cfg) = cfg.env_plugin()?;
-        let mut env = cli.registry()?.env(&id, &env_cfg)?;
+        // The env as trained, with this run's seed.
+        let mut env_cfg: toml::Table = toml::from_str(&spec.env_config)?;
+        env_cfg.insert("seed".into(), toml::Value::Integer(*seed as i64));
+        let mut env = cli
+            .registry()?
+            .env(&spec.env, &toml::to_string(&env_cfg)?)?;
         let mut obs = env.observation_buffers();
         let (mut returns, mut ms) = (Vec::new(), Vec::new());
         for _ in 0..*episodes {
