@@ -14,3 +14,11 @@ if [ "${REVERIE_SKIP_APT:-0}" != 1 ] && [ ! -f /usr/share/fonts/truetype/dejavu/
   $sudo apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends fonts-dejavu-core
 fi
+
+# The Python module's example and tests (tests/python.rs): numpy and pytest in .venv-py.
+venv="$here/../.venv-py"
+if ! "$venv/bin/python" -c "import numpy, pytest" 2>/dev/null; then
+  echo "setup: creating .venv-py with numpy and pytest"
+  python3 -m venv "$venv"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "numpy>=1.21" pytest
+fi

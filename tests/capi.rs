@@ -10,13 +10,11 @@ use std::process::Command;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-use reverie::model::ObsSpace;
-use reverie::plugin::{Env, Registry};
-use reverie::{Agent, AgentOptions, Observation};
-use reverie_tests::{build_dir, built_library, host_summary, train_tiny, workspace};
+use reverie_tests::{
+    build_dir, built_library, host_summary, rust_returns, train_tiny, workspace, POINTMASS,
+};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 
-const POINTMASS: &str = "org.reverie.env.pointmass";
 /// The env configs of the `tiny` and `tiny-pixels` presets (configs/); the state one with a
 /// wider reward, so that a barely trained agent's return still depends on every step it takes.
 const STATE_ENV: &str =
@@ -52,35 +50,6 @@ fn compile_program(src: &str, out: &Path) -> PathBuf {
         .unwrap_or_else(|e| panic!("cannot run `{cc}`: {e}"));
     assert!(status.success(), "{cc} failed on {src}");
     out.to_path_buf()
-}
-
-/// Episode returns of the Rust step API on the point mass, as host.c runs it.
-fn rust_returns(run: &Path, env_config: &str, episodes: usize) -> Vec<f64> {
-    let registry = Registry::discover(vec![build_dir()]).unwrap();
-    let mut env = Env::create(registry.descriptor(POINTMASS).unwrap(), env_config).unwrap();
-    let mut agent = Agent::open(run, AgentOptions::default()).unwrap();
-    let pixels = matches!(agent.spec().obs, ObsSpace::Pixels { .. });
-    let mut obs = env.observation_buffers();
-    (0..episodes)
-        .map(|_| {
-            env.reset(&mut obs).unwrap();
-            agent.reset().unwrap();
-            let mut ret = 0.0f64;
-            loop {
-                let view = if pixels {
-                    Observation::Pixels(&obs.pixels)
-                } else {
-                    Observation::State(&obs.state)
-                };
-                let action = agent.step(view).unwrap().to_vec();
-                let s = env.step(&action, &mut obs).unwrap();
-                ret += f64::from(s.reward);
-                if s.is_last {
-                    return ret;
-                }
-            }
-        })
-        .collect()
 }
 
 #[test]

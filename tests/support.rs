@@ -4,6 +4,13 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use reverie::model::ObsSpace;
+use reverie::plugin::{Env, Registry};
+use reverie::{Agent, AgentOptions, Observation};
+
+/// The point-mass env plugin's id.
+pub const POINTMASS: &str = "org.reverie.env.pointmass";
+
 /// The workspace root.
 pub fn workspace() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -118,5 +125,35 @@ pub fn host_summary(stdout: &str) -> std::collections::HashMap<String, f64> {
         .collect::<Vec<_>>()
         .chunks(2)
         .map(|kv| (kv[0].to_string(), kv[1].parse().expect("a number")))
+        .collect()
+}
+
+/// Episode returns of the Rust step API on the point mass (`env_config`), as the C and Python
+/// hosts run it: the checkpoint's default planner, seed 0.
+pub fn rust_returns(run: &Path, env_config: &str, episodes: usize) -> Vec<f64> {
+    let registry = Registry::discover(vec![build_dir()]).unwrap();
+    let mut env = Env::create(registry.descriptor(POINTMASS).unwrap(), env_config).unwrap();
+    let mut agent = Agent::open(run, AgentOptions::default()).unwrap();
+    let pixels = matches!(agent.spec().obs, ObsSpace::Pixels { .. });
+    let mut obs = env.observation_buffers();
+    (0..episodes)
+        .map(|_| {
+            env.reset(&mut obs).unwrap();
+            agent.reset().unwrap();
+            let mut ret = 0.0f64;
+            loop {
+                let view = if pixels {
+                    Observation::Pixels(&obs.pixels)
+                } else {
+                    Observation::State(&obs.state)
+                };
+                let action = agent.step(view).unwrap().to_vec();
+                let s = env.step(&action, &mut obs).unwrap();
+                ret += f64::from(s.reward);
+                if s.is_last {
+                    return ret;
+                }
+            }
+        })
         .collect()
 }
