@@ -23,6 +23,7 @@
 
 use std::path::PathBuf;
 use std::sync::{Mutex, MutexGuard, PoisonError};
+use std::time::Instant;
 
 use numpy::ndarray::{ArrayView, IxDyn};
 use numpy::{
@@ -174,12 +175,14 @@ fn read_obs<'py>(
             }
         )));
     }
-    let dtype = untyped.dtype().to_string();
+    // Only an error message needs the dtype's name (a Python str() call).
+    let dtype = || untyped.dtype().to_string();
     match space {
         ObsSpace::Pixels { .. } => {
             let a = array.extract::<PyReadonlyArrayDyn<u8>>().map_err(|_| {
                 ObservationError::new_err(format!(
-                    "observation: dtype {dtype}, the checkpoint takes {what} (convert with .astype(numpy.uint8))"
+                    "observation: dtype {}, the checkpoint takes {what} (convert with .astype(numpy.uint8))",
+                    dtype()
                 ))
             })?;
             Ok(if a.as_slice().is_ok() {
@@ -198,7 +201,8 @@ fn read_obs<'py>(
             }
             let a = array.extract::<PyReadonlyArrayDyn<f64>>().map_err(|_| {
                 ObservationError::new_err(format!(
-                    "observation: dtype {dtype}, the checkpoint takes {what} (float64 is converted)"
+                    "observation: dtype {}, the checkpoint takes {what} (float64 is converted)",
+                    dtype()
                 ))
             })?;
             Ok(Frames::StateCopy(
@@ -372,6 +376,27 @@ impl PyAgent {
         self.step_into(py, obs, Some(n), rw.as_slice_mut().expect("contiguous"))?;
         drop(rw);
         Ok(out)
+    }
+
+    /// Seconds per `Agent::step` over `n` steps on `obs`, timed inside Rust with no Python in
+    /// between: the reference against which scripts/bench_python.py measures `step`'s overhead.
+    fn _rust_step_seconds(
+        &self,
+        py: Python<'_>,
+        obs: &Bound<'_, PyAny>,
+        n: usize,
+    ) -> PyResult<f64> {
+        let frames = read_obs(py, obs, &self.spec.obs, None)?;
+        let view = frames.view();
+        py.detach(|| {
+            let mut agent = lock(&self.agent);
+            let t = Instant::now();
+            for _ in 0..n {
+                agent.step(view)?;
+            }
+            Ok(t.elapsed().as_secs_f64() / n.max(1) as f64)
+        })
+        .map_err(agent_error)
     }
 
     /// The whole acting state as bytes (latent state, last actions, random streams, planner
