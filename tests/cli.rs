@@ -210,6 +210,9 @@ fn agent_run_serves_a_checkpoint_through_the_step_api_with_each_planner() {
             "{line}"
         );
     }
+    // The host's own time limit: 2 episodes of 30 of the env's 100 steps.
+    let (ok, out, err) = reverie(&["agent", "run", run, "--episodes", "2", "--max-steps", "30"]);
+    assert!(ok && out.contains("ms p99 (60 steps)"), "{out}{err}");
     let (ok, _, err) = reverie(&["agent", "run", run, "--planner", "nonesuch"]);
     assert!(!ok && err.contains("org.reverie.planner.nonesuch"), "{err}");
 }

@@ -31,6 +31,10 @@ pub(super) enum AgentCommand {
         /// Seed of the env and the agent.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// End each episode after this many agent steps (the host's own time limit; default:
+        /// the env's).
+        #[arg(long)]
+        max_steps: Option<u64>,
     },
 }
 
@@ -42,6 +46,7 @@ pub(super) fn run(cli: &Cli, cmd: &AgentCommand) -> Result<()> {
         episodes,
         budget_ms,
         seed,
+        max_steps,
     } = cmd;
     for p in planner {
         let opts = AgentOptions {
@@ -66,7 +71,7 @@ pub(super) fn run(cli: &Cli, cmd: &AgentCommand) -> Result<()> {
             env.reset(&mut obs)?;
             agent.reset()?;
             let mut ret = 0f64;
-            loop {
+            for step in 1.. {
                 let o = if obs.pixels.is_empty() {
                     Observation::State(&obs.state)
                 } else {
@@ -77,7 +82,7 @@ pub(super) fn run(cli: &Cli, cmd: &AgentCommand) -> Result<()> {
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
                 let s = env.step(a, &mut obs)?;
                 ret += s.reward as f64;
-                if s.is_last {
+                if s.is_last || max_steps.is_some_and(|m| step >= m) {
                     break;
                 }
             }
