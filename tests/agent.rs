@@ -7,13 +7,14 @@ use std::sync::OnceLock;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use reverie::model::ObsSpace;
 use reverie::plugin::{EnvObs, Registry};
 use reverie::train::dreamer::Dreamer;
 use reverie::train::obs::obs_tensor;
 use reverie::train::Config;
 use reverie::{Agent, AgentErrorKind, AgentOptions, AgentState, Observation};
 use reverie_nn::Rng;
-use reverie_tests::{build_dir, train_tiny};
+use reverie_tests::{build_dir, train_tiny, workspace};
 
 /// One tiny checkpoint per preset for the whole test binary.
 fn checkpoint(preset: &'static str) -> PathBuf {
@@ -125,6 +126,31 @@ fn the_agent_acts_as_the_learner_does_on_states_and_pixels() {
             "{preset}: the actor does nothing"
         );
     }
+}
+
+/// The checkpoint shipped in checkpoints/ (walker_stand from pixels at the cpu preset; its
+/// README) opens with today's code and acts in the env it names.
+#[test]
+fn the_shipped_checkpoint_opens_and_acts_in_its_env() {
+    let dir = workspace().join("checkpoints/walker_stand-lbs-cpu");
+    let mut agent = Agent::open(&dir, options("actor")).unwrap();
+    let spec = agent.spec().clone();
+    assert_eq!(spec.env, "org.reverie.env.dmc");
+    assert_eq!(spec.task.as_deref(), Some("walker_stand"));
+    let frame = ObsSpace::Pixels {
+        height: 64,
+        width: 64,
+        channels: 3,
+    };
+    assert_eq!((spec.obs, spec.action_dim, spec.frames), (frame, 6, 12_000));
+    let actions = drive(&spec.checkpoint, 20, |obs, first| {
+        if first {
+            agent.reset().unwrap();
+        }
+        agent.step(observation(obs)).unwrap().to_vec()
+    });
+    assert!(actions.iter().flatten().all(|a| a.abs() <= 1.0));
+    assert!(actions.windows(2).any(|w| w[0] != w[1]), "{actions:?}");
 }
 
 #[test]
