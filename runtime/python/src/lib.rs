@@ -25,10 +25,10 @@ use std::path::PathBuf;
 use std::sync::{Mutex, MutexGuard, PoisonError};
 use std::time::Instant;
 
-use numpy::ndarray::{ArrayView, IxDyn};
+use numpy::ndarray::{ArrayView, Dimension, IxDyn};
 use numpy::{
-    PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
-    ToPyArray,
+    PyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray,
+    PyUntypedArrayMethods, ToPyArray,
 };
 use pyo3::create_exception;
 use pyo3::exceptions::PyException;
@@ -212,24 +212,6 @@ fn read_obs<'py>(
     }
 }
 
-/// The output array of a step: `out` checked against `shape`, or a new one.
-fn output<'py, D: numpy::ndarray::Dimension>(
-    out: Option<Bound<'py, numpy::PyArray<f32, D>>>,
-    make: impl FnOnce() -> Bound<'py, numpy::PyArray<f32, D>>,
-    shape: &[usize],
-) -> PyResult<Bound<'py, numpy::PyArray<f32, D>>> {
-    let Some(out) = out else {
-        return Ok(make());
-    };
-    if out.shape() != shape || !out.is_c_contiguous() {
-        return Err(ArgumentError::new_err(format!(
-            "out: a C-contiguous float32 array of shape {shape:?} is needed, got shape {:?}",
-            out.shape()
-        )));
-    }
-    Ok(out)
-}
-
 /// A trained checkpoint served through the step API.
 #[pyclass(module = "reverie", name = "Agent")]
 struct PyAgent {
@@ -239,16 +221,31 @@ struct PyAgent {
 }
 
 impl PyAgent {
-    /// Steps every slot: `obs` read for `batch`, actions written into `dst`.
-    fn step_into(
+    /// Steps every slot (`obs` read for `batch`) and writes the actions into `out` (checked
+    /// against `shape`), or into a new array from `make`.
+    fn step_out<'py, D: Dimension>(
         &self,
-        py: Python<'_>,
-        obs: &Bound<'_, PyAny>,
+        py: Python<'py>,
+        obs: &Bound<'py, PyAny>,
         batch: Option<usize>,
-        dst: &mut [f32],
-    ) -> PyResult<()> {
+        out: Option<Bound<'py, PyArray<f32, D>>>,
+        make: impl FnOnce() -> Bound<'py, PyArray<f32, D>>,
+        shape: &[usize],
+    ) -> PyResult<Bound<'py, PyArray<f32, D>>> {
+        let out = match out {
+            None => make(),
+            Some(o) if o.shape() == shape && o.is_c_contiguous() => o,
+            Some(o) => return Err(ArgumentError::new_err(format!(
+                "out: a C-contiguous float32 array of shape {shape:?} is needed, got shape {:?}",
+                o.shape()
+            ))),
+        };
         let frames = read_obs(py, obs, &self.spec.obs, batch)?;
         let view = frames.view();
+        let mut rw = out
+            .try_readwrite()
+            .map_err(|e| ArgumentError::new_err(format!("out: {e}")))?;
+        let dst = rw.as_slice_mut().expect("checked contiguous");
         py.detach(|| {
             let mut agent = lock(&self.agent);
             let actions = match batch {
@@ -258,7 +255,9 @@ impl PyAgent {
             dst.copy_from_slice(actions);
             Ok(())
         })
-        .map_err(agent_error)
+        .map_err(agent_error)?;
+        drop(rw);
+        Ok(out)
     }
 }
 
@@ -351,13 +350,7 @@ impl PyAgent {
         out: Option<Bound<'py, PyArray1<f32>>>,
     ) -> PyResult<Bound<'py, PyArray1<f32>>> {
         let a = self.spec.action_dim;
-        let out = output(out, || PyArray1::zeros(py, a, false), &[a])?;
-        let mut rw = out
-            .try_readwrite()
-            .map_err(|e| ArgumentError::new_err(format!("out: {e}")))?;
-        self.step_into(py, obs, None, rw.as_slice_mut().expect("contiguous"))?;
-        drop(rw);
-        Ok(out)
+        self.step_out(py, obs, None, out, || PyArray1::zeros(py, a, false), &[a])
     }
 
     /// One action per slot (float32, [batch, A]) for one observation per slot ([batch, ...]).
@@ -369,13 +362,8 @@ impl PyAgent {
         out: Option<Bound<'py, PyArray2<f32>>>,
     ) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let (n, a) = (self.spec.batch, self.spec.action_dim);
-        let out = output(out, || PyArray2::zeros(py, [n, a], false), &[n, a])?;
-        let mut rw = out
-            .try_readwrite()
-            .map_err(|e| ArgumentError::new_err(format!("out: {e}")))?;
-        self.step_into(py, obs, Some(n), rw.as_slice_mut().expect("contiguous"))?;
-        drop(rw);
-        Ok(out)
+        let make = || PyArray2::zeros(py, [n, a], false);
+        self.step_out(py, obs, Some(n), out, make, &[n, a])
     }
 
     /// Seconds per `Agent::step` over `n` steps on `obs`, timed inside Rust with no Python in
