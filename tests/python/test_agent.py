@@ -2,7 +2,10 @@
 runs this file with pytest): specs, actions, zero-copy output, state round trips, batches,
 the env wrapper, and every bad input as a typed exception whose message names the thing."""
 
+import ast
+import inspect
 import os
+import pathlib
 import threading
 
 import numpy as np
@@ -252,3 +255,24 @@ def test_bad_actions_raise_plugin_errors_naming_the_action():
         env.step(np.array([np.nan, 0.0], np.float32))
     with pytest.raises(reverie.ArgumentError, match="action"):
         env.step("left")
+
+
+def test_the_type_stubs_name_what_the_module_has():
+    stub = pathlib.Path(__file__).parents[2] / "runtime/python/reverie.pyi"
+    tree = ast.parse(stub.read_text())
+    classes = [n for n in tree.body if isinstance(n, ast.ClassDef)]
+    assert {c.name for c in classes} == set(reverie.__all__) == {
+        n for n in dir(reverie) if not n.startswith("_")
+    }
+    for c in classes:
+        cls = getattr(reverie, c.name)
+        for base in c.bases:
+            assert issubclass(cls, getattr(reverie, base.id, Exception)), (c.name, base.id)
+        for f in [n for n in c.body if isinstance(n, ast.FunctionDef)]:
+            if any(getattr(d, "id", None) == "property" for d in f.decorator_list):
+                assert hasattr(cls, f.name), (c.name, f.name)  # a pyo3 getter
+                continue
+            want = [a.arg for a in f.args.args + f.args.kwonlyargs if a.arg != "self"]
+            target = cls if f.name == "__init__" else getattr(cls, f.name)  # pyo3: on the class
+            got = [p for p in inspect.signature(target).parameters if p != "self"]
+            assert got == want, (c.name, f.name, got, want)
