@@ -235,10 +235,12 @@ impl PyAgent {
         let out = match out {
             None => make(),
             Some(o) if o.shape() == shape && o.is_c_contiguous() => o,
-            Some(o) => return Err(ArgumentError::new_err(format!(
+            Some(o) => {
+                return Err(ArgumentError::new_err(format!(
                 "out: a C-contiguous float32 array of shape {shape:?} is needed, got shape {:?}",
                 o.shape()
-            ))),
+            )))
+            }
         };
         let frames = read_obs(py, obs, &self.spec.obs, batch)?;
         let view = frames.view();
