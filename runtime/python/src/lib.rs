@@ -136,15 +136,16 @@ impl Frames<'_> {
     }
 }
 
-/// The shape of one observation of `space` (H, W, C or D), and what it is called.
-fn obs_shape(space: &ObsSpace) -> (Vec<usize>, &'static str) {
+/// The shape of one observation of `space` (H, W, C or D; the first `len` of the array), and
+/// what it is called. An array, so that checking a step's observation allocates nothing.
+fn obs_shape(space: &ObsSpace) -> ([usize; 3], usize, &'static str) {
     match *space {
         ObsSpace::Pixels {
             height,
             width,
             channels,
-        } => (vec![height, width, channels], "uint8 H×W×C frames"),
-        ObsSpace::State { dim } => (vec![dim], "float32 state vectors"),
+        } => ([height, width, channels], 3, "uint8 H×W×C frames"),
+        ObsSpace::State { dim } => ([dim, 0, 0], 1, "float32 state vectors"),
     }
 }
 
@@ -161,10 +162,13 @@ fn read_obs<'py>(
         py.import("numpy")?.call_method1("asarray", (obs,))?
     };
     let untyped = array.cast::<PyUntypedArray>()?;
-    let (one, what) = obs_shape(space);
-    let mut want: Vec<usize> = batch.into_iter().collect();
-    want.extend(&one);
-    if untyped.shape() != want.as_slice() {
+    let (one, len, what) = obs_shape(space);
+    let mut want = [0usize; 4];
+    let lead = usize::from(batch.is_some());
+    want[0] = batch.unwrap_or(0);
+    want[lead..lead + len].copy_from_slice(&one[..len]);
+    let want = &want[..lead + len];
+    if untyped.shape() != want {
         return Err(ObservationError::new_err(format!(
             "observation: shape {:?}, the checkpoint takes {what} of shape {want:?}{}",
             untyped.shape(),
@@ -311,13 +315,13 @@ impl PyAgent {
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = &self.spec;
         let d = PyDict::new(py);
-        let (shape, _) = obs_shape(&s.obs);
+        let (shape, len, _) = obs_shape(&s.obs);
         let kind = match s.obs {
             ObsSpace::Pixels { .. } => "pixels",
             ObsSpace::State { .. } => "state",
         };
         d.set_item("obs", kind)?;
-        d.set_item("obs_shape", shape)?;
+        d.set_item("obs_shape", shape[..len].to_vec())?;
         d.set_item("action_dim", s.action_dim)?;
         d.set_item("action_low", s.action_low.clone())?;
         d.set_item("action_high", s.action_high.clone())?;
