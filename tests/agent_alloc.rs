@@ -1,8 +1,7 @@
 //! The step API allocates nothing per step after the first (which copies the weights into the
 //! host acting engine): a counting global allocator around `Agent::step`, for the actor on
-//! states. Its own test binary, since the allocator counts the whole process. (On pixels the
-//! `gemm` crate's packing buffers of the encoder's convolutions are still allocated per call:
-//! two per layer; see ARCHITECTURE.md §4, the step API.)
+//! states and on pixels (whose convolutions run on `sgemm_unpacked`, which packs into the
+//! stack). Its own test binary, since the allocator counts the whole process.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -37,21 +36,31 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-#[test]
-fn actor_steps_allocate_nothing_after_the_first() {
-    let dir = tempfile::tempdir().unwrap();
-    let file = train_tiny(&dir.path().join("run"), "tiny");
+/// 200 steps (a reset halfway) of an agent on `file` after its first, counted.
+fn allocations_in_steps(file: &std::path::Path) -> usize {
     let opts = AgentOptions {
         planner: Some("actor".into()),
         plugin_path: vec![build_dir()],
         ..Default::default()
     };
-    let mut agent = Agent::open(&file, opts).unwrap();
-    let reverie::model::ObsSpace::State { dim } = agent.spec().obs else {
-        panic!("the tiny preset observes states");
+    let mut agent = Agent::open(file, opts).unwrap();
+    let (state, frame);
+    let obs = match agent.spec().obs {
+        reverie::model::ObsSpace::State { dim } => {
+            state = vec![0.1f32; dim];
+            Observation::State(&state)
+        }
+        reverie::model::ObsSpace::Pixels {
+            height,
+            width,
+            channels,
+        } => {
+            frame = (0..height * width * channels)
+                .map(|i| (i * 7 % 251) as u8)
+                .collect::<Vec<u8>>();
+            Observation::Pixels(&frame)
+        }
     };
-    let state = vec![0.1f32; dim];
-    let obs = Observation::State(&state);
     agent.step(obs).unwrap();
     ALLOCATIONS.store(0, Ordering::Relaxed);
     COUNTING.store(true, Ordering::Relaxed);
@@ -64,9 +73,19 @@ fn actor_steps_allocate_nothing_after_the_first() {
     }
     COUNTING.store(false, Ordering::Relaxed);
     assert!(sum.is_finite());
-    assert_eq!(
-        ALLOCATIONS.load(Ordering::Relaxed),
-        0,
-        "heap allocations in 200 steps"
-    );
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+// One test: the allocator counts the whole process, so nothing may run beside it.
+#[test]
+fn actor_steps_allocate_nothing_after_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    for preset in ["tiny", "tiny-pixels"] {
+        let file = train_tiny(&dir.path().join(preset), preset);
+        assert_eq!(
+            allocations_in_steps(&file),
+            0,
+            "heap allocations in 200 steps at {preset}"
+        );
+    }
 }

@@ -2,7 +2,7 @@
 //! written with reverie-nn's layers, timed with the kernels on (`--mode fast`) or with candle's
 //! reference ops (`--mode ref`, i.e. `kernels::set_enabled(false)`), plus a GEMM peak probe.
 //!
-//!     cargo bench -p reverie-nn --bench kernels -- <w1|w1layers|w2|w3|w4|peak> [--mode fast|ref]
+//!     cargo bench -p reverie-nn --bench kernels -- <w1|w1layers|w2|w3|w4|peak|convgemm> [--mode fast|ref]
 //!         [--reps N] [--warmup N] [--batch N] [--depth 48] [--cands 512] ...
 //!
 //! Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the environment.
@@ -65,7 +65,7 @@ fn report(mode: &str, b: &str, v: &str, macs: f64, ts: &[f64]) {
     };
     let all: Vec<String> = ts.iter().map(|t| format!("{t:.1}")).collect();
     println!(
-        "{{\"fw\": \"candle-{mode}\", \"bench\": \"{b}\", \"variant\": \"{v}\", \"threads\": \"{}\", \"median_ms\": {med:.3}, \"min_ms\": {:.3}, \"reps\": {}, \"gmacs\": {:.4}, \"all_ms\": [{}]}}",
+        "{{\"fw\": \"candle-{mode}\", \"bench\": \"{b}\", \"variant\": \"{v}\", \"threads\": \"{}\", \"median_ms\": {med:.4}, \"min_ms\": {:.4}, \"reps\": {}, \"gmacs\": {:.4}, \"all_ms\": [{}]}}",
         threads(),
         s[0],
         s.len(),
@@ -662,13 +662,78 @@ fn peak(a: &Args, mode: &str) -> Result<()> {
     Ok(())
 }
 
+/// The GEMMs of one sample's convolutions when acting (cpu preset, 64×64 frames, depth 16;
+/// tiny-pixels, 32×32, depth 8) and of the reference encoder's first layer (depth 48, which
+/// training's one-sample chunks also take): `sgemm_unpacked` against the `gemm` crate's
+/// `sgemm` (the path it replaced), interleaved rep by rep, medians.
+fn convgemm(a: &Args, mode: &str) -> Result<()> {
+    let reps = a.get("reps", 200);
+    let mut rng = Rng::new(0);
+    let shapes = [
+        (16, 961, 48),
+        (32, 196, 256),
+        (64, 36, 512),
+        (128, 4, 1024),
+        (8, 225, 48),
+        (16, 36, 128),
+        (32, 4, 256),
+        (48, 961, 48),
+    ];
+    for &(m, n, k) in &shapes {
+        let w = rng.normal_vec(m * k);
+        let cols = rng.normal_vec(k * n);
+        let mut out = vec![0.0f32; m * n];
+        let mut t_unpacked = Vec::with_capacity(reps);
+        let mut t_crate = Vec::with_capacity(reps);
+        for r in 0..reps + 10 {
+            let t = Instant::now();
+            kernels::gemm::sgemm_unpacked(m, n, k, &mut out, n, &w, k, &cols, n);
+            let e1 = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
+            kernels::gemm::sgemm(
+                m,
+                n,
+                k,
+                &mut out,
+                n,
+                true,
+                Mat::rm(&w, k),
+                Mat::rm(&cols, n),
+            );
+            let e2 = t.elapsed().as_secs_f64() * 1e3;
+            if r >= 10 {
+                t_unpacked.push(e1);
+                t_crate.push(e2);
+            }
+        }
+        let macs = (m * n * k) as f64;
+        report(
+            mode,
+            "convgemm_unpacked",
+            &format!("{m}x{n}x{k}"),
+            macs,
+            &t_unpacked,
+        );
+        report(
+            mode,
+            "convgemm_gemm_crate",
+            &format!("{m}x{n}x{k}"),
+            macs,
+            &t_crate,
+        );
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let argv: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| a != "--bench")
         .collect();
     let Some(which) = argv.first().cloned() else {
-        eprintln!("usage: kernels <w1|w1layers|w2|w3|w4|peak> [--mode fast|ref] [--key value]");
+        eprintln!(
+            "usage: kernels <w1|w1layers|w2|w3|w4|peak|convgemm> [--mode fast|ref] [--key value]"
+        );
         return Ok(());
     };
     let mut kv = HashMap::new();
@@ -695,6 +760,7 @@ fn main() -> Result<()> {
         "w3" => w3(&a, &mode),
         "w4" => w4(&a, &mode),
         "peak" => peak(&a, &mode),
+        "convgemm" => convgemm(&a, &mode),
         other => {
             eprintln!("unknown workload {other}");
             Ok(())

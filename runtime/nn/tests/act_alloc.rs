@@ -1,15 +1,13 @@
-//! The acting engine allocates nothing inside a step (nor when it copies new weights): a
-//! counting global allocator, counted on the test's own thread only. The one exception is
-//! inside the `gemm` crate: a conv layer's product (o × rows · rows × ho·wo) packs its
-//! operands into a buffer that gemm allocates per call; the test checks that the CNN step
-//! allocates exactly what those bare products do.
+//! The acting engine allocates nothing inside a step (nor when it copies new weights), on
+//! pixels (its convolutions' products run on `sgemm_unpacked`, not the `gemm` crate, which
+//! allocates its packing buffers per call) and on states: a counting global allocator,
+//! counted on the test's own thread only.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use candle_core::{Device, Tensor};
 use reverie_nn::kernels::act::{ActLayers, ActNet, EncoderLayers};
-use reverie_nn::kernels::gemm::{sgemm, Mat};
 use reverie_nn::{Conv2d, Linear, LnGru, Mlp, ParamStore, Rng, Vb};
 
 struct Counting;
@@ -41,23 +39,6 @@ fn allocs() -> usize {
     ALLOCS.with(|c| c.get())
 }
 
-/// Allocations of one conv-shaped product y (o × q) = w (o × rows) · cols (rows × q).
-fn gemm_allocs(o: usize, rows: usize, q: usize) -> usize {
-    let (w, cols, mut y) = (vec![0.5; o * rows], vec![0.5; rows * q], vec![0.0; o * q]);
-    let before = allocs();
-    sgemm(
-        o,
-        q,
-        rows,
-        &mut y,
-        q,
-        true,
-        Mat::rm(&w, rows),
-        Mat::rm(&cols, q),
-    );
-    allocs() - before
-}
-
 #[test]
 fn act_steps_and_weight_copies_do_not_allocate() {
     let dev = Device::Cpu;
@@ -80,13 +61,6 @@ fn act_steps_and_weight_copies_do_not_allocate() {
     let actor = Mlp::new(&mut vb.pp("a"), g * cl + d, units, 2, None).unwrap();
     let mean = Linear::new(&mut vb.pp("am"), units, a, true).unwrap();
     let std = Linear::new(&mut vb.pp("as"), units, a, true).unwrap();
-    // The first call also sets gemm up (cache sizes, thread-local buffers).
-    gemm_allocs(4, 3 * 16, 31 * 31);
-    let in_gemm = gemm_allocs(4, 3 * 16, 31 * 31) + gemm_allocs(8, 4 * 16, 14 * 14);
-    assert!(
-        in_gemm <= 4,
-        "gemm allocates {in_gemm} times for two products"
-    );
     let cases = [
         (
             EncoderLayers::Cnn {
@@ -95,11 +69,10 @@ fn act_steps_and_weight_copies_do_not_allocate() {
             },
             &obs_out_cnn,
             3 * 64 * 64,
-            in_gemm,
         ),
-        (EncoderLayers::Mlp(&enc_mlp), &obs_out_mlp, 7, 0),
+        (EncoderLayers::Mlp(&enc_mlp), &obs_out_mlp, 7),
     ];
-    for (encoder, obs_out, obs_len, per_step) in cases {
+    for (encoder, obs_out, obs_len) in cases {
         let layers = ActLayers {
             encoder,
             img_in: &img_in,
@@ -119,19 +92,15 @@ fn act_steps_and_weight_copies_do_not_allocate() {
             .unwrap()
             .to_vec1()
             .unwrap();
-        // One warm-up step (gemm's per-thread packing buffers, CPU feature detection).
+        // One warm-up step (CPU feature detection).
         net.step(&obs, true, true, &mut rng, &mut s);
         let before = allocs();
         for i in 0..10 {
             net.step(&obs, i == 4, i % 2 == 0, &mut rng, &mut s);
         }
-        assert_eq!(allocs() - before, 10 * per_step, "allocations in 10 steps");
+        assert_eq!(allocs() - before, 0, "allocations in 10 steps");
         net.copy_weights(&layers).unwrap();
-        assert_eq!(
-            allocs() - before,
-            10 * per_step,
-            "allocations in a weight copy"
-        );
+        assert_eq!(allocs() - before, 0, "allocations in a weight copy");
         assert!(s.action.iter().all(|v| v.abs() < 1.0));
     }
 }

@@ -17,7 +17,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::gemm::{sgemm, Mat};
+use super::gemm::{sgemm, sgemm_unpacked, Mat};
 use super::{cpu_slice, from_vec, with_f32};
 
 /// Target number of GEMM columns per chunk (samples × output pixels).
@@ -238,7 +238,12 @@ pub(super) fn conv2d_chunk(
     for (oc, row) in out.chunks_mut(q).enumerate() {
         row.fill(b[oc]);
     }
-    sgemm(o, q, rows, out, q, true, Mat::rm(w, rows), Mat::rm(cols, q));
+    if nbj == 1 {
+        // One sample (acting, or a large map): small enough to skip packing, and so allocation.
+        sgemm_unpacked(o, q, rows, out, q, w, rows, cols, q);
+    } else {
+        sgemm(o, q, rows, out, q, true, Mat::rm(w, rows), Mat::rm(cols, q));
+    }
     if nbj > 1 {
         scatter(&tmp[..o * q], o, p, nbj, ych);
     }

@@ -141,6 +141,190 @@ fn sgemm_with(
     }
 }
 
+/// `dst (m×n) += a (m×k) · b (k×n)` for row-major `a` and `b` (leading dimensions `lda`, `ldb`),
+/// without packing and so without allocating (the `gemm` crate allocates its packing buffers on
+/// every call). For products small enough that packing buys little, such as one sample's
+/// convolution when acting; larger ones belong to [`sgemm`]. AVX2+FMA register tiles (on
+/// AVX-512 machines too: one code path, tested everywhere), each element of `a` broadcast
+/// against 8-wide rows of `b`; on CPUs without them it falls back to [`sgemm`].
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_unpacked(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    ld: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        check(dst.len(), m, n, ld, 1, "dst");
+        check(a.len(), m, k, lda, 1, "lhs");
+        check(b.len(), k, n, ldb, 1, "rhs");
+        // SAFETY: the CPU has AVX2 and FMA; every index the tiles read or write, (i·ld + j)
+        // with i < rows and j < cols of its matrix, was checked above (lanes past `n` are
+        // masked, and masked lanes are not accessed); `dst` is borrowed mutably and so aliases
+        // neither operand.
+        unsafe {
+            avx2::sgemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                ld,
+                a.as_ptr(),
+                lda,
+                b.as_ptr(),
+                ldb,
+            )
+        };
+        return;
+    }
+    sgemm(m, n, k, dst, ld, true, Mat::rm(a, lda), Mat::rm(b, ldb));
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// Columns of `b` per panel (two vectors) and rows per panel (16 KiB on the stack).
+    const NC: usize = 16;
+    const KC: usize = 256;
+
+    /// One tile: `dst[..MR, ..8·NV] += a[..MR, ..k] · panel[..k, ..8·NV]`, the panel's rows
+    /// `NC` apart; with `MASKED`, only the lanes set in `last` of each row's last vector are
+    /// stored.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `dst` and `a` cover the tile's rows (and `dst` its unmasked lanes).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn tile<const MR: usize, const NV: usize, const MASKED: bool>(
+        k: usize,
+        dst: *mut f32,
+        ld: usize,
+        a: *const f32,
+        lda: usize,
+        panel: &[f32; NC * KC],
+        last: __m256i,
+    ) {
+        let mut acc = [[_mm256_setzero_ps(); NV]; MR];
+        for (p, row) in panel.chunks_exact(NC).take(k).enumerate() {
+            let mut bv = [_mm256_setzero_ps(); NV];
+            for (v, x) in bv.iter_mut().enumerate() {
+                // SAFETY: 8·v + 8 ≤ NC.
+                *x = unsafe { _mm256_loadu_ps(row.as_ptr().add(8 * v)) };
+            }
+            for (r, accs) in acc.iter_mut().enumerate() {
+                // SAFETY: within the tile's rows of `a`, as the caller promised.
+                let av = _mm256_set1_ps(unsafe { *a.add(r * lda + p) });
+                for (x, &bx) in accs.iter_mut().zip(&bv) {
+                    *x = _mm256_fmadd_ps(av, bx, *x);
+                }
+            }
+        }
+        for (r, accs) in acc.iter().enumerate() {
+            for (v, &x) in accs.iter().enumerate() {
+                // SAFETY: within the tile, as the caller promised.
+                unsafe {
+                    let ptr = dst.add(r * ld + 8 * v);
+                    if MASKED && v + 1 == NV {
+                        let old = _mm256_maskload_ps(ptr, last);
+                        _mm256_maskstore_ps(ptr, last, _mm256_add_ps(old, x));
+                    } else {
+                        _mm256_storeu_ps(ptr, _mm256_add_ps(_mm256_loadu_ps(ptr), x));
+                    }
+                }
+            }
+        }
+    }
+
+    /// `b` is copied panel by panel (`KC` rows × `NC` columns, zero-padded) into a stack
+    /// buffer, so that the tiles stream it from L1 whatever `ldb` is; tiles are 6 rows × 16
+    /// columns or 8 × 8: at most 12 accumulators, the panel's vectors and one broadcast in the
+    /// 16 registers with one to spare (4 × 24 spills an accumulator every iteration), and at
+    /// least 8 accumulators in flight where the rows allow (an FMA's latency is 4–5 cycles,
+    /// with 2 issued per cycle).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `dst`, `a` and `b` cover (m×n, ld), (m×k, lda) and (k×n, ldb).
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn sgemm(
+        m: usize,
+        n: usize,
+        k: usize,
+        dst: *mut f32,
+        ld: usize,
+        a: *const f32,
+        lda: usize,
+        b: *const f32,
+        ldb: usize,
+    ) {
+        let mut panel = [0.0f32; NC * KC];
+        let mut j = 0;
+        while j < n {
+            let w = (n - j).min(NC);
+            let nv = w.div_ceil(8);
+            let tail = (w - 8 * (nv - 1)) as i32;
+            let last = _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(tail),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            );
+            let rows = [8, 6][nv - 1];
+            let mut p0 = 0;
+            while p0 < k {
+                let kc = (k - p0).min(KC);
+                for (p, prow) in panel.chunks_exact_mut(NC).take(kc).enumerate() {
+                    // SAFETY: row p0 + p < k of `b`, columns j..j + w ≤ n.
+                    let src = unsafe { std::slice::from_raw_parts(b.add((p0 + p) * ldb + j), w) };
+                    prow[..w].copy_from_slice(src);
+                    prow[w..].fill(0.0);
+                }
+                let mut i = 0;
+                while i < m {
+                    let mr = (m - i).min(rows);
+                    // SAFETY: the tile at (i, j), depth p0.., lies within the matrices.
+                    let (d, aa) = unsafe { (dst.add(i * ld + j), a.add(i * lda + p0)) };
+                    macro_rules! arms {
+                        ($(($r:literal, $v:literal)),*) => {
+                            match (mr, nv, tail < 8) {
+                                $(($r, $v, false) => unsafe { tile::<$r, $v, false>(kc, d, ld, aa, lda, &panel, last) },
+                                  ($r, $v, true) => unsafe { tile::<$r, $v, true>(kc, d, ld, aa, lda, &panel, last) },)*
+                                _ => unreachable!("tile {mr}×{nv}"),
+                            }
+                        };
+                    }
+                    arms!(
+                        (1, 1),
+                        (2, 1),
+                        (3, 1),
+                        (4, 1),
+                        (5, 1),
+                        (6, 1),
+                        (7, 1),
+                        (8, 1),
+                        (1, 2),
+                        (2, 2),
+                        (3, 2),
+                        (4, 2),
+                        (5, 2),
+                        (6, 2)
+                    );
+                    i += mr;
+                }
+                p0 += kc;
+            }
+            j += w;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -158,6 +342,47 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn kernels_sgemm_unpacked_matches_naive_on_every_tile_shape() {
+        let mut rng = Rng::new(12);
+        // Rows and columns cover every tile (1–8 rows, 1–4 vectors, masked tails) and the
+        // convolution shapes of the presets (16×961×48 ... 128×4×1024).
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (3, 5, 7),
+            (9, 17, 3),
+            (13, 63, 10),
+            (5, 64, 2),
+            (16, 961, 48),
+            (32, 196, 256),
+            (64, 36, 512),
+            (128, 4, 1024),
+            (11, 130, 33),
+        ] {
+            let (lda, ldb, ld) = (k + 3, n + 5, n + 2);
+            let a = rng.normal_vec(m * lda);
+            let b = rng.normal_vec(k * ldb);
+            let want = naive(m, n, k, Mat::rm(&a, lda), Mat::rm(&b, ldb));
+            let mut got = vec![0.5f32; m * ld];
+            sgemm_unpacked(m, n, k, &mut got, ld, &a, lda, &b, ldb);
+            for i in 0..m {
+                for j in 0..ld {
+                    let g = got[i * ld + j];
+                    if j < n {
+                        let w = want[i * n + j];
+                        let tol = 1e-5 * (k as f32).sqrt() * (1.0 + w.abs());
+                        assert!(
+                            (g - 0.5 - w).abs() < tol,
+                            "{m}×{n}×{k} at ({i},{j}): {g} vs {w}"
+                        );
+                    } else {
+                        assert_eq!(g, 0.5, "{m}×{n}×{k}: column {j} past n was written");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
