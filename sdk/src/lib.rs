@@ -12,6 +12,7 @@
 //!
 //! The SDK has no dependencies, so C-minded and non-candle plugins stay light.
 #![deny(missing_docs)]
+#![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod abi;
 pub mod author;

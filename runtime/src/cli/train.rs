@@ -395,9 +395,16 @@ pub(super) struct PlotArgs {
     /// The update metric compared across several runs.
     #[arg(long, default_value = "imag_reward_raw")]
     key: String,
+    /// Compare the runs' evaluation returns in one panel instead: runs named alike but for a
+    /// `-s<seed>` suffix are one curve, their mean with the min–max band over seeds shaded.
+    #[arg(long)]
+    eval: bool,
 }
 
 pub(super) fn plot(a: &PlotArgs) -> Result<()> {
+    if a.eval {
+        return plot_eval(a);
+    }
     if a.runs.len() > 1 {
         return plot_compare(a);
     }
@@ -410,38 +417,29 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
         vec![(
             "intrinsic reward (imagined)".to_string(),
             vec![
-                Series {
-                    label: "raw".into(),
-                    points: read_series(&m, "train", "frame", "imag_reward_raw")?,
-                },
-                Series {
-                    label: "normalised".into(),
-                    points: read_series(&m, "train", "frame", "imag_reward")?,
-                },
+                Series::line("raw", read_series(&m, "train", "frame", "imag_reward_raw")?),
+                Series::line(
+                    "normalised",
+                    read_series(&m, "train", "frame", "imag_reward")?,
+                ),
             ],
         )]
     } else {
         vec![(
             "return".to_string(),
             vec![
-                Series {
-                    label: "eval (actor mean)".into(),
-                    points: ev,
-                },
-                Series {
-                    label: "train episodes (moving avg 10)".into(),
-                    points: smooth(&ep, 10),
-                },
+                Series::line("eval (actor mean)", ev),
+                Series::line("train episodes (moving avg 10)", smooth(&ep, 10)),
             ],
         )]
     };
     let train = |keys: &[&str]| -> Result<Vec<Series>> {
         keys.iter()
             .map(|k| {
-                Ok(Series {
-                    label: k.to_string(),
-                    points: read_series(&m, "train", "frame", k)?,
-                })
+                Ok(Series::line(
+                    k.to_string(),
+                    read_series(&m, "train", "frame", k)?,
+                ))
             })
             .collect()
     };
@@ -471,6 +469,83 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
     Ok(())
 }
 
+/// The name of a run without its seed: `lbs-actor-s3` → `lbs-actor`.
+fn without_seed(name: &str) -> &str {
+    match name.rsplit_once("-s") {
+        Some((stem, seed)) if !seed.is_empty() && seed.bytes().all(|b| b.is_ascii_digit()) => stem,
+        _ => name,
+    }
+}
+
+/// A run's (frame, value) points.
+type Curve = Vec<(f64, f64)>;
+
+/// Mean and (x, min, max) over seeds at each frame where any seed evaluated.
+fn over_seeds(seeds: &[Curve]) -> (Curve, Vec<(f64, f64, f64)>) {
+    let mut at: std::collections::BTreeMap<u64, Vec<f64>> = Default::default();
+    for s in seeds {
+        for &(x, y) in s {
+            at.entry(x as u64).or_default().push(y);
+        }
+    }
+    let mean = at
+        .iter()
+        .map(|(&x, ys)| (x as f64, ys.iter().sum::<f64>() / ys.len() as f64))
+        .collect();
+    let band = at
+        .iter()
+        .map(|(&x, ys)| {
+            let lo = ys.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            (x as f64, lo, hi)
+        })
+        .collect();
+    (mean, band)
+}
+
+/// One panel: each group of runs (named alike but for the seed) as its mean eval return, with
+/// the spread over seeds shaded; the table of means printed.
+fn plot_eval(a: &PlotArgs) -> Result<()> {
+    let out = a.out.clone().context("--eval needs --out for the PNG")?;
+    let mut groups: Vec<(String, Vec<Curve>)> = Vec::new();
+    for run in &a.runs {
+        let name = run
+            .file_name()
+            .map_or("run".into(), |s| s.to_string_lossy().to_string());
+        let points = read_series(&run.join("metrics.jsonl"), "eval", "frame", "return")?;
+        if points.is_empty() {
+            bail!(
+                "{} has no evaluation records (eval every 0 frames?)",
+                run.display()
+            );
+        }
+        let stem = without_seed(&name).to_string();
+        match groups.iter_mut().find(|(g, _)| *g == stem) {
+            Some((_, seeds)) => seeds.push(points),
+            None => groups.push((stem, vec![points])),
+        }
+    }
+    let mut series = Vec::new();
+    for (name, seeds) in &groups {
+        let (mean, band) = over_seeds(seeds);
+        let row: Vec<String> = mean.iter().map(|(x, y)| format!("{x}: {y:.1}")).collect();
+        println!("{name} ({} seed(s)): {}", seeds.len(), row.join(", "));
+        let label = format!(
+            "{name} ({} seed{})",
+            seeds.len(),
+            if seeds.len() == 1 { "" } else { "s" }
+        );
+        series.push(Series {
+            label,
+            points: mean,
+            band: if seeds.len() > 1 { band } else { Vec::new() },
+        });
+    }
+    plot_panels(&out, "evaluation return", &[("eval return".into(), series)])?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
 /// One panel per run: `--key` of its update records against frames.
 fn plot_compare(a: &PlotArgs) -> Result<()> {
     let out = a
@@ -488,10 +563,7 @@ fn plot_compare(a: &PlotArgs) -> Result<()> {
         }
         panels.push((
             name.clone(),
-            vec![Series {
-                label: format!("{name}: {}", a.key),
-                points,
-            }],
+            vec![Series::line(format!("{name}: {}", a.key), points)],
         ));
     }
     plot_panels(&out, &a.key, &panels)?;
@@ -521,6 +593,29 @@ fn explorer_metric_names(metrics: &std::path::Path) -> Result<Vec<String>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn eval_curves_group_runs_by_name_without_the_seed() {
+        assert_eq!(without_seed("lbs-actor-s12"), "lbs-actor");
+        assert_eq!(without_seed("scratch-dyna_mpc-s1"), "scratch-dyna_mpc");
+        assert_eq!(without_seed("runs-s"), "runs-s");
+        assert_eq!(without_seed("walker-stand"), "walker-stand");
+        assert_eq!(without_seed("a-s1x"), "a-s1x");
+        // A frame the second seed has not reached yet counts the first alone.
+        let (mean, band) = over_seeds(&[
+            vec![(0.0, 10.0), (5000.0, 30.0), (10000.0, 50.0)],
+            vec![(0.0, 20.0), (5000.0, 10.0)],
+        ]);
+        assert_eq!(mean, vec![(0.0, 15.0), (5000.0, 20.0), (10000.0, 50.0)]);
+        assert_eq!(
+            band,
+            vec![
+                (0.0, 10.0, 20.0),
+                (5000.0, 10.0, 30.0),
+                (10000.0, 50.0, 50.0)
+            ]
+        );
+    }
 
     #[test]
     fn overrides_set_nested_keys_and_reject_unknown_ones() {

@@ -35,10 +35,22 @@ fn font_available() -> bool {
     })
 }
 
-/// One curve: label, points, colour.
+/// One curve: label and points, with an optional shaded band (x, low, high) around it, such as
+/// the spread over seeds (empty: none).
 pub struct Series {
     pub label: String,
     pub points: Vec<(f64, f64)>,
+    pub band: Vec<(f64, f64, f64)>,
+}
+
+impl Series {
+    pub fn line(label: impl Into<String>, points: Vec<(f64, f64)>) -> Self {
+        Series {
+            label: label.into(),
+            points,
+            band: Vec::new(),
+        }
+    }
 }
 
 /// Draws panels (title, y label, series) stacked vertically into one PNG, x = frames.
@@ -56,9 +68,12 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
     let areas = root.split_evenly((panels.len().max(1), 1));
     let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
     for (area, (ylabel, series)) in areas.iter().zip(panels) {
-        let pts = series.iter().flat_map(|s| s.points.iter());
+        let pts = series.iter().flat_map(|s| {
+            let band = s.band.iter().flat_map(|&(x, lo, hi)| [(x, lo), (x, hi)]);
+            s.points.iter().copied().chain(band)
+        });
         let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-        for &(x, y) in pts {
+        for (x, y) in pts {
             if y.is_finite() {
                 x0 = x0.min(x);
                 x1 = x1.max(x);
@@ -90,6 +105,16 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
         mesh.draw().map_err(|e| anyhow!("{e}"))?;
         for (i, s) in series.iter().enumerate() {
             let c = colours[i % colours.len()];
+            if !s.band.is_empty() {
+                let outline = s.band.iter().map(|&(x, lo, _)| (x, lo));
+                let outline = outline.chain(s.band.iter().rev().map(|&(x, _, hi)| (x, hi)));
+                chart
+                    .draw_series(std::iter::once(Polygon::new(
+                        outline.collect::<Vec<_>>(),
+                        c.mix(0.15).filled(),
+                    )))
+                    .map_err(|e| anyhow!("{e}"))?;
+            }
             let drawn = chart
                 .draw_series(LineSeries::new(s.points.iter().copied(), c.stroke_width(2)))
                 .map_err(|e| anyhow!("{e}"))?;

@@ -1,7 +1,7 @@
 //! The `extern "C"` shims behind [`export_plugins!`](crate::export_plugins): one generic function
 //! per vtable slot, each inside `catch_unwind`.
 
-use super::tensor::{name_of, out_tensor, tensor_ref, Inputs};
+use super::tensor::{check_stamp, list_items, name_of, out_tensor, tensor_ref, Inputs};
 use super::{
     check_action, first_non_finite, Env, Explorer, Meta, Model, Observation, Planner, PlannerSpec,
     PluginError, PluginResult,
@@ -9,14 +9,17 @@ use super::{
 use crate::abi::*;
 use core::ffi::{c_char, c_void, CStr};
 use std::any::Any;
+use std::cell::{Cell, RefCell};
 use std::ffi::CString;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
-/// A plugin instance as the host sees it: the plugin value plus its error slot.
+/// A plugin instance as the host sees it: the plugin value plus its error slot. The slot and
+/// the poison flag are cells, so that calls the ABI gives a `const` instance (`save`, `spec`)
+/// can record an error without writing through a shared pointer.
 struct Instance<T> {
     plugin: T,
-    last_error: CString,
-    poisoned: bool,
+    last_error: RefCell<CString>,
+    poisoned: Cell<bool>,
 }
 
 /// The text of a caught panic's payload.
@@ -34,8 +37,37 @@ fn to_cstring(s: String) -> CString {
     CString::new(s.replace('\0', "\\0")).unwrap_or_default()
 }
 
-/// Runs `f` on the instance behind `inst`, turning errors and panics into a status and the
-/// instance's `last_error`.
+/// Runs `f` on `plugin` unless the instance is poisoned, turning errors and panics into a
+/// status and the instance's `last_error` (a panic poisons it).
+fn guarded<T, P>(
+    last_error: &RefCell<CString>,
+    poisoned: &Cell<bool>,
+    plugin: P,
+    f: impl FnOnce(P) -> PluginResult<()>,
+) -> RvStatus {
+    if poisoned.get() {
+        *last_error.borrow_mut() = to_cstring(format!(
+            "{} panicked in an earlier call; destroy this instance and create a new one",
+            core::any::type_name::<T>()
+        ));
+        return RV_ERR_PANIC;
+    }
+    match catch_unwind(AssertUnwindSafe(|| f(plugin))) {
+        Ok(Ok(())) => RV_OK,
+        Ok(Err(e)) => {
+            *last_error.borrow_mut() = to_cstring(e.message);
+            e.status
+        }
+        Err(p) => {
+            poisoned.set(true);
+            *last_error.borrow_mut() =
+                to_cstring(format!("plugin panicked: {}", panic_message(&*p)));
+            RV_ERR_PANIC
+        }
+    }
+}
+
+/// Runs `f` on the instance behind `inst` ([`guarded`]).
 ///
 /// # Safety
 /// `inst` must be NULL or an instance created by this SDK for type `T`, not used concurrently.
@@ -43,30 +75,31 @@ unsafe fn with_instance<T>(
     inst: *mut RvInstance,
     f: impl FnOnce(&mut T) -> PluginResult<()>,
 ) -> RvStatus {
-    if inst.is_null() {
+    // SAFETY: NULL or a live Instance<T> that nothing else borrows now (the caller).
+    let Some(inst) = (unsafe { (inst as *mut Instance<T>).as_mut() }) else {
         return RV_ERR_INVALID_ARGUMENT;
-    }
-    let inst = &mut *(inst as *mut Instance<T>);
-    if inst.poisoned {
-        inst.last_error = to_cstring(format!(
-            "{} panicked in an earlier call; destroy this instance and create a new one",
-            core::any::type_name::<T>()
-        ));
-        return RV_ERR_PANIC;
-    }
-    let plugin = &mut inst.plugin;
-    match catch_unwind(AssertUnwindSafe(|| f(plugin))) {
-        Ok(Ok(())) => RV_OK,
-        Ok(Err(e)) => {
-            inst.last_error = to_cstring(e.message);
-            e.status
-        }
-        Err(p) => {
-            inst.poisoned = true;
-            inst.last_error = to_cstring(format!("plugin panicked: {}", panic_message(&*p)));
-            RV_ERR_PANIC
-        }
-    }
+    };
+    let Instance {
+        plugin,
+        last_error,
+        poisoned,
+    } = inst;
+    guarded::<T, _>(last_error, poisoned, plugin, f)
+}
+
+/// As [`with_instance`], for the slots the ABI gives a `const` instance: `f` reads the plugin.
+///
+/// # Safety
+/// As [`with_instance`].
+unsafe fn with_instance_ref<T>(
+    inst: *const RvInstance,
+    f: impl FnOnce(&T) -> PluginResult<()>,
+) -> RvStatus {
+    // SAFETY: NULL or a live Instance<T> (the caller).
+    let Some(inst) = (unsafe { (inst as *const Instance<T>).as_ref() }) else {
+        return RV_ERR_INVALID_ARGUMENT;
+    };
+    guarded::<T, _>(&inst.last_error, &inst.poisoned, &inst.plugin, f)
 }
 
 /// Writes `message` NUL-terminated into a host's error buffer of `capacity` bytes (the
@@ -105,7 +138,8 @@ unsafe fn create_instance<T>(
         let config = if config_toml.is_null() {
             ""
         } else {
-            CStr::from_ptr(config_toml)
+            // SAFETY: non-NULL and NUL-terminated (the ABI).
+            unsafe { CStr::from_ptr(config_toml) }
                 .to_str()
                 .map_err(|_| PluginError::config("config TOML is not UTF-8"))?
         };
@@ -122,14 +156,16 @@ unsafe fn create_instance<T>(
         Ok(plugin) => {
             let boxed = Box::new(Instance {
                 plugin,
-                last_error: CString::default(),
-                poisoned: false,
+                last_error: RefCell::default(),
+                poisoned: Cell::new(false),
             });
-            *out_instance = Box::into_raw(boxed) as *mut RvInstance;
+            // SAFETY: checked non-NULL above; the host owns a writable pointer there.
+            unsafe { *out_instance = Box::into_raw(boxed) as *mut RvInstance };
             RV_OK
         }
         Err(e) => {
-            write_error(error, error_capacity, &e.message);
+            // SAFETY: NULL or `error_capacity` writable bytes (the ABI).
+            unsafe { write_error(error, error_capacity, &e.message) };
             e.status
         }
     }
@@ -138,8 +174,9 @@ unsafe fn create_instance<T>(
 unsafe extern "C" fn destroy<T>(inst: *mut RvInstance) {
     if !inst.is_null() {
         // A panicking Drop must not unwind into C; the instance is gone either way.
+        // SAFETY: an instance this SDK boxed in `create`, destroyed once (the ABI).
         let _ = catch_unwind(AssertUnwindSafe(|| {
-            drop(Box::from_raw(inst as *mut Instance<T>))
+            drop(unsafe { Box::from_raw(inst as *mut Instance<T>) })
         }));
     }
 }
@@ -148,7 +185,9 @@ unsafe extern "C" fn last_error<T>(inst: *const RvInstance) -> *const c_char {
     if inst.is_null() {
         return c"instance is NULL".as_ptr();
     }
-    (*(inst as *const Instance<T>)).last_error.as_ptr()
+    // SAFETY: a live Instance<T>, not inside another call (the ABI); the string stays valid
+    // until the instance's next call.
+    unsafe { (*(inst as *const Instance<T>)).last_error.borrow().as_ptr() }
 }
 
 unsafe fn save_with<T>(
@@ -156,22 +195,26 @@ unsafe fn save_with<T>(
     writer: *const RvWriter,
     save: impl FnOnce(&T) -> PluginResult<Vec<u8>>,
 ) -> RvStatus {
-    with_instance::<T>(inst as *mut RvInstance, |p| {
-        let w = writer
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("writer is NULL"))?;
-        let write = w
-            .write
-            .ok_or_else(|| PluginError::invalid("writer has no write function"))?;
-        let blob = save(p)?;
-        match write(w.ctx, blob.as_ptr(), blob.len()) {
-            RV_OK => Ok(()),
-            st => Err(PluginError::new(
-                st,
-                format!("host writer failed with status {st}"),
-            )),
-        }
-    })
+    // SAFETY: the host's instance and writer, valid for the call (the ABI).
+    unsafe {
+        with_instance_ref::<T>(inst, |p| {
+            let w = writer
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("writer is NULL"))?;
+            check_stamp::<RvWriter>(w.struct_size, "writer")?;
+            let write = w
+                .write
+                .ok_or_else(|| PluginError::invalid("writer has no write function"))?;
+            let blob = save(p)?;
+            match write(w.ctx, blob.as_ptr(), blob.len()) {
+                RV_OK => Ok(()),
+                st => Err(PluginError::new(
+                    st,
+                    format!("host writer failed with status {st}"),
+                )),
+            }
+        })
+    }
 }
 
 unsafe fn load_with<T>(
@@ -180,16 +223,19 @@ unsafe fn load_with<T>(
     len: usize,
     load: impl FnOnce(&mut T, &[u8]) -> PluginResult<()>,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let blob: &[u8] = if len == 0 {
-            &[]
-        } else if data.is_null() {
-            return Err(PluginError::invalid("state data is NULL"));
-        } else {
-            core::slice::from_raw_parts(data, len)
+    let blob: &[u8] = if len == 0 {
+        &[]
+    } else if data.is_null() {
+        // SAFETY: the host's instance (the ABI).
+        return unsafe {
+            with_instance::<T>(inst, |_| Err(PluginError::invalid("state data is NULL")))
         };
-        load(p, blob)
-    })
+    } else {
+        // SAFETY: non-NULL, `len` readable bytes for the call (the ABI).
+        unsafe { core::slice::from_raw_parts(data, len) }
+    };
+    // SAFETY: the host's instance (the ABI).
+    unsafe { with_instance::<T>(inst, |p| load(p, blob)) }
 }
 
 // ---- explorer ----
@@ -202,17 +248,20 @@ unsafe extern "C" fn explorer_create<T: Explorer>(
     error: *mut c_char,
     error_capacity: usize,
 ) -> RvStatus {
-    create_instance(config_toml, out_instance, error, error_capacity, |cfg| {
-        if dims.is_null() {
-            return Err(PluginError::invalid("dims is NULL"));
-        }
-        // Read only the part the host filled (`struct_size`); fields it predates stay 0.
-        let mut d = RvExplorerDims::default();
-        let given = (*dims).struct_size as usize;
-        let n = given.min(core::mem::size_of::<RvExplorerDims>());
-        core::ptr::copy_nonoverlapping(dims as *const u8, &mut d as *mut _ as *mut u8, n);
-        T::create(cfg, &d)
-    })
+    // SAFETY: the host's pointers, valid for the call as the ABI describes them (`dims` NULL or `struct_size` readable bytes, of which at most the struct's own are copied).
+    unsafe {
+        create_instance(config_toml, out_instance, error, error_capacity, |cfg| {
+            if dims.is_null() {
+                return Err(PluginError::invalid("dims is NULL"));
+            }
+            // Read only the part the host filled (`struct_size`); fields it predates stay 0.
+            let mut d = RvExplorerDims::default();
+            let given = (*dims).struct_size as usize;
+            let n = given.min(core::mem::size_of::<RvExplorerDims>());
+            core::ptr::copy_nonoverlapping(dims as *const u8, &mut d as *mut _ as *mut u8, n);
+            T::create(cfg, &d)
+        })
+    }
 }
 
 unsafe extern "C" fn explorer_train<T: Explorer>(
@@ -220,27 +269,37 @@ unsafe extern "C" fn explorer_train<T: Explorer>(
     inputs: *const RvTensorList,
     metrics: *mut RvMetrics,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let inputs = Inputs::from_raw(inputs)?;
-        let values = p.train(&inputs)?;
-        if let Some(m) = metrics.as_mut() {
-            let n = values.len().min(m.capacity as usize);
-            for (i, (name, value)) in values.iter().take(n).enumerate() {
-                let slot = &mut *m.items.add(i);
-                slot.name = [0; RV_METRIC_NAME_LEN];
-                for (dst, src) in slot
-                    .name
-                    .iter_mut()
-                    .zip(name.bytes().take(RV_METRIC_NAME_LEN - 1))
-                {
-                    *dst = src as c_char;
+    // SAFETY: the host's instance, inputs and metrics (NULL or `capacity` writable items, checked non-NULL), valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let inputs = Inputs::from_raw(inputs)?;
+            let values = p.train(&inputs)?;
+            if let Some(m) = metrics.as_mut() {
+                check_stamp::<RvMetrics>(m.struct_size, "metrics")?;
+                if m.capacity > 0 && m.items.is_null() {
+                    return Err(PluginError::invalid(format!(
+                        "metrics.items is NULL but capacity is {}",
+                        m.capacity
+                    )));
                 }
-                slot.value = *value;
+                let n = values.len().min(m.capacity as usize);
+                for (i, (name, value)) in values.iter().take(n).enumerate() {
+                    let slot = &mut *m.items.add(i);
+                    slot.name = [0; RV_METRIC_NAME_LEN];
+                    for (dst, src) in slot
+                        .name
+                        .iter_mut()
+                        .zip(name.bytes().take(RV_METRIC_NAME_LEN - 1))
+                    {
+                        *dst = src as c_char;
+                    }
+                    slot.value = *value;
+                }
+                m.count = n as u32;
             }
-            m.count = n as u32;
-        }
-        Ok(())
-    })
+            Ok(())
+        })
+    }
 }
 
 /// The shared body of `relabel` and `reward`: both write a host-allocated reward tensor.
@@ -250,13 +309,16 @@ unsafe fn reward_into<T: Explorer>(
     out_reward: *const RvTensor,
     call: impl FnOnce(&mut T, &Inputs<'_>, &mut super::OutTensor<'_>) -> PluginResult<()>,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let inputs = Inputs::from_raw(inputs)?;
-        let out = out_reward
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("out_reward is NULL"))?;
-        call(p, &inputs, &mut out_tensor(out, "reward")?)
-    })
+    // SAFETY: the host's instance, inputs and output tensor, valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let inputs = Inputs::from_raw(inputs)?;
+            let out = out_reward
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("out_reward is NULL"))?;
+            call(p, &inputs, &mut out_tensor(out, "reward")?)
+        })
+    }
 }
 
 unsafe extern "C" fn explorer_relabel<T: Explorer>(
@@ -264,7 +326,8 @@ unsafe extern "C" fn explorer_relabel<T: Explorer>(
     inputs: *const RvTensorList,
     out_reward: *const RvTensor,
 ) -> RvStatus {
-    reward_into::<T>(inst, inputs, out_reward, |p, i, o| p.relabel(i, o))
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { reward_into::<T>(inst, inputs, out_reward, |p, i, o| p.relabel(i, o)) }
 }
 
 unsafe extern "C" fn explorer_reward<T: Explorer>(
@@ -272,7 +335,8 @@ unsafe extern "C" fn explorer_reward<T: Explorer>(
     inputs: *const RvTensorList,
     out_reward: *const RvTensor,
 ) -> RvStatus {
-    reward_into::<T>(inst, inputs, out_reward, |p, i, o| p.reward(i, o))
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { reward_into::<T>(inst, inputs, out_reward, |p, i, o| p.reward(i, o)) }
 }
 
 unsafe extern "C" fn explorer_reward_vjp<T: Explorer>(
@@ -281,55 +345,63 @@ unsafe extern "C" fn explorer_reward_vjp<T: Explorer>(
     grad_reward: *const RvTensor,
     out_grads: *const RvTensorList,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let inputs = Inputs::from_raw(inputs)?;
-        let g = grad_reward
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("grad_reward is NULL"))?;
-        let g = tensor_ref(g, "grad_reward")?;
-        let list = out_grads
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("out_grads is NULL"))?;
-        let raw = if list.count == 0 {
-            &[][..]
-        } else {
-            core::slice::from_raw_parts(list.items, list.count as usize)
-        };
-        let mut outs = Vec::with_capacity(raw.len());
-        for (i, nt) in raw.iter().enumerate() {
-            let name = name_of(nt, i)?;
-            outs.push((name.to_string(), out_tensor(&nt.tensor, name)?));
-        }
-        p.reward_vjp(&inputs, &g, &mut outs)
-    })
+    // SAFETY: the host's instance, inputs, gradient and output tensors, valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let inputs = Inputs::from_raw(inputs)?;
+            let g = grad_reward
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("grad_reward is NULL"))?;
+            let g = tensor_ref(g, "grad_reward")?;
+            let list = out_grads
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("out_grads is NULL"))?;
+            let raw = list_items(list, "out_grads")?;
+            let mut outs = Vec::with_capacity(raw.len());
+            for (i, nt) in raw.iter().enumerate() {
+                let name = name_of(nt, i)?;
+                outs.push((name.to_string(), out_tensor(&nt.tensor, name)?));
+            }
+            p.reward_vjp(&inputs, &g, &mut outs)
+        })
+    }
 }
 
+/// 0 (no context) for a NULL or poisoned instance or a panic, which poisons it.
 unsafe extern "C" fn explorer_context_dim<T: Explorer>(inst: *const RvInstance) -> u32 {
-    if inst.is_null() {
-        return 0;
-    }
-    let inst = &*(inst as *const Instance<T>);
-    catch_unwind(AssertUnwindSafe(|| inst.plugin.context_dim())).unwrap_or(0)
+    let mut dim = 0;
+    // SAFETY: NULL or the host's live instance (the ABI).
+    unsafe {
+        with_instance_ref::<T>(inst, |p| {
+            dim = p.context_dim();
+            Ok(())
+        })
+    };
+    dim
 }
 
 unsafe extern "C" fn explorer_sample_context<T: Explorer>(
     inst: *mut RvInstance,
     out: *const RvTensor,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let out = out
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("out_context is NULL"))?;
-        let out = out_tensor(out, "context")?;
-        p.sample_context(out.data)
-    })
+    // SAFETY: the host's instance and output tensor, valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let out = out
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("out_context is NULL"))?;
+            let out = out_tensor(out, "context")?;
+            p.sample_context(out.data)
+        })
+    }
 }
 
 unsafe extern "C" fn explorer_save<T: Explorer>(
     inst: *const RvInstance,
     w: *const RvWriter,
 ) -> RvStatus {
-    save_with::<T>(inst, w, |p| p.save())
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { save_with::<T>(inst, w, |p| p.save()) }
 }
 
 unsafe extern "C" fn explorer_load<T: Explorer>(
@@ -337,7 +409,8 @@ unsafe extern "C" fn explorer_load<T: Explorer>(
     d: *const u8,
     n: usize,
 ) -> RvStatus {
-    load_with::<T>(inst, d, n, |p, b| p.load(b))
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { load_with::<T>(inst, d, n, |p, b| p.load(b)) }
 }
 
 fn explorer_vtable<T: Explorer>() -> RvExplorerVtable {
@@ -404,33 +477,38 @@ unsafe extern "C" fn planner_create<T: Planner>(
     error: *mut c_char,
     error_capacity: usize,
 ) -> RvStatus {
-    create_instance(config_toml, out_instance, error, error_capacity, |cfg| {
-        let s = spec
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("spec is NULL"))?;
-        let a = s.action_dim as usize;
-        if a > 0 && (s.action_low.is_null() || s.action_high.is_null()) {
-            return Err(PluginError::invalid("spec.action_low/action_high is NULL"));
-        }
-        let bounds = |p: *const f32| {
-            if a == 0 {
-                Vec::new()
-            } else {
-                core::slice::from_raw_parts(p, a).to_vec()
+    // SAFETY: the host's pointers, valid for the call (the ABI): the spec's bounds hold `action_dim` floats each.
+    unsafe {
+        create_instance(config_toml, out_instance, error, error_capacity, |cfg| {
+            let s = spec
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("spec is NULL"))?;
+            check_stamp::<RvPlannerSpec>(s.struct_size, "spec")?;
+            let a = s.action_dim as usize;
+            if a > 0 && (s.action_low.is_null() || s.action_high.is_null()) {
+                return Err(PluginError::invalid("spec.action_low/action_high is NULL"));
             }
-        };
-        let spec = PlannerSpec {
-            action_dim: a,
-            action_low: bounds(s.action_low),
-            action_high: bounds(s.action_high),
-            seed: s.seed,
-        };
-        T::create(cfg, &spec)
-    })
+            let bounds = |p: *const f32| {
+                if a == 0 {
+                    Vec::new()
+                } else {
+                    core::slice::from_raw_parts(p, a).to_vec()
+                }
+            };
+            let spec = PlannerSpec {
+                action_dim: a,
+                action_low: bounds(s.action_low),
+                action_high: bounds(s.action_high),
+                seed: s.seed,
+            };
+            T::create(cfg, &spec)
+        })
+    }
 }
 
 unsafe extern "C" fn planner_reset<T: Planner>(inst: *mut RvInstance) -> RvStatus {
-    with_instance::<T>(inst, |p| p.reset())
+    // SAFETY: the host's instance (the ABI).
+    unsafe { with_instance::<T>(inst, |p| p.reset()) }
 }
 
 unsafe extern "C" fn planner_plan<T: Planner>(
@@ -439,37 +517,52 @@ unsafe extern "C" fn planner_plan<T: Planner>(
     mode: u32,
     out_action: *mut f32,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let raw = model
-            .as_ref()
-            .ok_or_else(|| PluginError::invalid("model is NULL"))?;
-        if out_action.is_null() {
-            return Err(PluginError::invalid("out_action is NULL"));
-        }
-        let explore = match mode {
-            RV_PLAN_EXPLORE => true,
-            RV_PLAN_EVAL => false,
-            m => return Err(PluginError::invalid(format!("unknown plan mode {m}"))),
-        };
-        let model = Model { raw };
-        let mut action = vec![0f32; model.action_dim()];
-        p.plan(&model, explore, &mut action)?;
-        if let Some(i) = first_non_finite(&action) {
-            return Err(PluginError::new(
-                RV_ERR_NON_FINITE,
-                format!("planned action[{i}] is {}", action[i]),
-            ));
-        }
-        core::ptr::copy_nonoverlapping(action.as_ptr(), out_action, action.len());
-        Ok(())
-    })
+    // SAFETY: the host's instance, model (its callbacks valid for the call) and `out_action` of `action_dim` writable floats (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let raw = model
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("model is NULL"))?;
+            // The fields of ABI version 1, before the appended `budget_ns` (read only when covered).
+            let v1 = core::mem::offset_of!(RvModel, budget_ns);
+            if (raw.struct_size as usize) < v1 {
+                return Err(PluginError::new(
+                    RV_ERR_ABI,
+                    format!(
+                        "model: struct_size {} is smaller than the {v1} bytes of rv_model_t's first fields",
+                        raw.struct_size
+                    ),
+                ));
+            }
+            if out_action.is_null() {
+                return Err(PluginError::invalid("out_action is NULL"));
+            }
+            let explore = match mode {
+                RV_PLAN_EXPLORE => true,
+                RV_PLAN_EVAL => false,
+                m => return Err(PluginError::invalid(format!("unknown plan mode {m}"))),
+            };
+            let model = Model { raw };
+            let mut action = vec![0f32; model.action_dim()];
+            p.plan(&model, explore, &mut action)?;
+            if let Some(i) = first_non_finite(&action) {
+                return Err(PluginError::new(
+                    RV_ERR_NON_FINITE,
+                    format!("planned action[{i}] is {}", action[i]),
+                ));
+            }
+            core::ptr::copy_nonoverlapping(action.as_ptr(), out_action, action.len());
+            Ok(())
+        })
+    }
 }
 
 unsafe extern "C" fn planner_save<T: Planner>(
     inst: *const RvInstance,
     w: *const RvWriter,
 ) -> RvStatus {
-    save_with::<T>(inst, w, |p| p.save())
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { save_with::<T>(inst, w, |p| p.save()) }
 }
 
 unsafe extern "C" fn planner_load<T: Planner>(
@@ -477,7 +570,8 @@ unsafe extern "C" fn planner_load<T: Planner>(
     d: *const u8,
     n: usize,
 ) -> RvStatus {
-    load_with::<T>(inst, d, n, |p, b| p.load(b))
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { load_with::<T>(inst, d, n, |p, b| p.load(b)) }
 }
 
 fn planner_vtable<T: Planner>() -> RvPlannerVtable {
@@ -510,38 +604,47 @@ unsafe extern "C" fn env_create<T: Env>(
     error: *mut c_char,
     error_capacity: usize,
 ) -> RvStatus {
-    create_instance(config_toml, out_instance, error, error_capacity, T::create)
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { create_instance(config_toml, out_instance, error, error_capacity, T::create) }
 }
 
 unsafe extern "C" fn env_spec<T: Env>(inst: *const RvInstance, out: *mut RvEnvSpec) -> RvStatus {
-    with_instance::<T>(inst as *mut RvInstance, |p| {
-        let out = out
-            .as_mut()
-            .ok_or_else(|| PluginError::invalid("out_spec is NULL"))?;
-        *out = RvEnvSpec {
-            struct_size: core::mem::size_of::<RvEnvSpec>() as u32,
-            ..p.spec()
-        };
-        Ok(())
-    })
+    // SAFETY: the host's instance and `out` (NULL or writable), valid for the call (the ABI).
+    unsafe {
+        with_instance_ref::<T>(inst, |p| {
+            let out = out
+                .as_mut()
+                .ok_or_else(|| PluginError::invalid("out_spec is NULL"))?;
+            *out = RvEnvSpec {
+                struct_size: core::mem::size_of::<RvEnvSpec>() as u32,
+                ..p.spec()
+            };
+            Ok(())
+        })
+    }
 }
 
+/// The host's observation buffers (NULL `obs`: none), its stamp checked.
+///
 /// # Safety
-/// `obs` must be NULL or hold buffers sized by `spec`.
-unsafe fn observation<'a>(obs: *const RvObs, spec: &RvEnvSpec) -> Observation<'a> {
-    let Some(o) = obs.as_ref() else {
-        return Observation {
+/// `obs` must be NULL or a stamped `rv_obs_t` whose non-NULL buffers are sized by `spec`.
+unsafe fn observation<'a>(obs: *const RvObs, spec: &RvEnvSpec) -> PluginResult<Observation<'a>> {
+    // SAFETY: NULL or a readable rv_obs_t (the caller).
+    let Some(o) = (unsafe { obs.as_ref() }) else {
+        return Ok(Observation {
             pixels: None,
             state: None,
-        };
+        });
     };
+    check_stamp::<RvObs>(o.struct_size, "obs")?;
     let npix = (spec.obs_height * spec.obs_width * spec.obs_channels) as usize;
-    let pixels =
-        (!o.pixels.is_null() && npix > 0).then(|| core::slice::from_raw_parts_mut(o.pixels, npix));
+    // SAFETY (both): non-NULL buffers of the spec's sizes, writable for the call (the caller).
+    let pixels = (!o.pixels.is_null() && npix > 0)
+        .then(|| unsafe { core::slice::from_raw_parts_mut(o.pixels, npix) });
     let nstate = spec.state_dim as usize;
     let state = (!o.state.is_null() && nstate > 0)
-        .then(|| core::slice::from_raw_parts_mut(o.state, nstate));
-    Observation { pixels, state }
+        .then(|| unsafe { core::slice::from_raw_parts_mut(o.state, nstate) });
+    Ok(Observation { pixels, state })
 }
 
 fn check_state_finite(obs: &Observation<'_>) -> PluginResult<()> {
@@ -557,12 +660,15 @@ fn check_state_finite(obs: &Observation<'_>) -> PluginResult<()> {
 }
 
 unsafe extern "C" fn env_reset<T: Env>(inst: *mut RvInstance, obs: *const RvObs) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let spec = p.spec();
-        let mut o = observation(obs, &spec);
-        p.reset(&mut o)?;
-        check_state_finite(&o)
-    })
+    // SAFETY: the host's instance and observation buffers, valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let spec = p.spec();
+            let mut o = observation(obs, &spec)?;
+            p.reset(&mut o)?;
+            check_state_finite(&o)
+        })
+    }
 }
 
 unsafe extern "C" fn env_step<T: Env>(
@@ -572,47 +678,52 @@ unsafe extern "C" fn env_step<T: Env>(
     obs: *const RvObs,
     out_result: *mut RvStepResult,
 ) -> RvStatus {
-    with_instance::<T>(inst, |p| {
-        let spec = p.spec();
-        if action.is_null() && action_len > 0 {
-            return Err(PluginError::invalid("action is NULL"));
-        }
-        let out = out_result
-            .as_mut()
-            .ok_or_else(|| PluginError::invalid("out_result is NULL"))?;
-        let a = if action_len == 0 {
-            &[][..]
-        } else {
-            core::slice::from_raw_parts(action, action_len as usize)
-        };
-        check_action(a, spec.action_dim as usize)?;
-        let mut o = observation(obs, &spec);
-        let step = p.step(a, &mut o)?;
-        check_state_finite(&o)?;
-        if !step.reward.is_finite() {
-            return Err(PluginError::new(
-                RV_ERR_NON_FINITE,
-                format!("reward is {}", step.reward),
-            ));
-        }
-        *out = RvStepResult {
-            struct_size: core::mem::size_of::<RvStepResult>() as u32,
-            reward: step.reward,
-            discount: step.discount,
-            is_first: 0,
-            is_last: step.is_last as u8,
-            is_terminal: step.is_terminal as u8,
-        };
-        Ok(())
-    })
+    // SAFETY: the host's instance, `action` of `action_len` floats, observation buffers and `out_result`, valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let spec = p.spec();
+            if action.is_null() && action_len > 0 {
+                return Err(PluginError::invalid("action is NULL"));
+            }
+            let out = out_result
+                .as_mut()
+                .ok_or_else(|| PluginError::invalid("out_result is NULL"))?;
+            let a = if action_len == 0 {
+                &[][..]
+            } else {
+                core::slice::from_raw_parts(action, action_len as usize)
+            };
+            check_action(a, spec.action_dim as usize)?;
+            let mut o = observation(obs, &spec)?;
+            let step = p.step(a, &mut o)?;
+            check_state_finite(&o)?;
+            if !step.reward.is_finite() {
+                return Err(PluginError::new(
+                    RV_ERR_NON_FINITE,
+                    format!("reward is {}", step.reward),
+                ));
+            }
+            *out = RvStepResult {
+                struct_size: core::mem::size_of::<RvStepResult>() as u32,
+                reward: step.reward,
+                discount: step.discount,
+                is_first: 0,
+                is_last: step.is_last as u8,
+                is_terminal: step.is_terminal as u8,
+            };
+            Ok(())
+        })
+    }
 }
 
 unsafe extern "C" fn env_save<T: Env>(inst: *const RvInstance, w: *const RvWriter) -> RvStatus {
-    save_with::<T>(inst, w, |p| p.save())
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { save_with::<T>(inst, w, |p| p.save()) }
 }
 
 unsafe extern "C" fn env_load<T: Env>(inst: *mut RvInstance, d: *const u8, n: usize) -> RvStatus {
-    load_with::<T>(inst, d, n, |p, b| p.load(b))
+    // SAFETY: the host's pointers, valid for the call (the ABI).
+    unsafe { load_with::<T>(inst, d, n, |p, b| p.load(b)) }
 }
 
 fn env_vtable<T: Env>() -> RvEnvVtable {
@@ -751,7 +862,8 @@ pub unsafe fn entry_for(
     plugin_abi_version: *mut u32,
 ) -> *const RvPluginEntry {
     if !plugin_abi_version.is_null() {
-        *plugin_abi_version = RV_ABI_VERSION;
+        // SAFETY: non-NULL and writable (the caller).
+        unsafe { *plugin_abi_version = RV_ABI_VERSION };
     }
     if host_abi_version == RV_ABI_VERSION {
         &entry.entry

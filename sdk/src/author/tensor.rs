@@ -84,8 +84,14 @@ pub(crate) unsafe fn tensor_ref<'a>(t: &'a RvTensor, what: &str) -> PluginResult
     let data = match t.dtype {
         RV_DTYPE_F32 if n == 0 => TensorData::F32(&[]),
         RV_DTYPE_U8 if n == 0 => TensorData::U8(&[]),
-        RV_DTYPE_F32 => TensorData::F32(core::slice::from_raw_parts(t.data as *const f32, n)),
-        RV_DTYPE_U8 => TensorData::U8(core::slice::from_raw_parts(t.data as *const u8, n)),
+        // SAFETY (both arms): `data` is non-NULL (checked_shape) and holds n elements of the
+        // dtype for 'a, as the caller promised.
+        RV_DTYPE_F32 => {
+            TensorData::F32(unsafe { core::slice::from_raw_parts(t.data as *const f32, n) })
+        }
+        RV_DTYPE_U8 => {
+            TensorData::U8(unsafe { core::slice::from_raw_parts(t.data as *const u8, n) })
+        }
         d => {
             return Err(PluginError::invalid(format!(
                 "tensor `{what}`: unknown dtype {d}"
@@ -114,7 +120,8 @@ pub(crate) unsafe fn out_tensor<'a>(t: &'a RvTensor, what: &str) -> PluginResult
     let data: &mut [f32] = if n == 0 {
         &mut []
     } else {
-        core::slice::from_raw_parts_mut(t.data as *mut f32, n)
+        // SAFETY: non-NULL (checked_shape); n writable, unaliased f32s for 'a (the caller).
+        unsafe { core::slice::from_raw_parts_mut(t.data as *mut f32, n) }
     };
     Ok(OutTensor { shape, data })
 }
@@ -129,24 +136,17 @@ impl<'a> Inputs<'a> {
     /// # Safety
     /// `list` must be NULL or a valid list whose items and data live for `'a`.
     pub(crate) unsafe fn from_raw(list: *const RvTensorList) -> PluginResult<Self> {
-        if list.is_null() {
+        // SAFETY: NULL or a valid list for 'a (the caller).
+        let Some(list) = (unsafe { list.as_ref() }) else {
             return Ok(Self { items: Vec::new() });
-        }
-        let list = &*list;
-        if list.count > 0 && list.items.is_null() {
-            return Err(PluginError::invalid(
-                "tensor list has items NULL but count > 0",
-            ));
-        }
-        let raw = if list.count == 0 {
-            &[][..]
-        } else {
-            core::slice::from_raw_parts(list.items, list.count as usize)
         };
+        // SAFETY: as above.
+        let raw = unsafe { list_items(list, "inputs") }?;
         let mut items = Vec::with_capacity(raw.len());
         for (i, nt) in raw.iter().enumerate() {
-            let name = name_of(nt, i)?;
-            items.push((name, tensor_ref(&nt.tensor, name)?));
+            // SAFETY: the list's names and data are valid for 'a (the caller).
+            let name = unsafe { name_of(nt, i) }?;
+            items.push((name, unsafe { tensor_ref(&nt.tensor, name) }?));
         }
         Ok(Self { items })
     }
@@ -175,15 +175,51 @@ impl<'a> Inputs<'a> {
     }
 }
 
+/// Checks that a host struct's `struct_size` covers the whole struct the SDK reads (each such
+/// struct has had all its fields since ABI version 1), naming `what`.
+pub(crate) fn check_stamp<S>(struct_size: u32, what: &str) -> PluginResult<()> {
+    let need = core::mem::size_of::<S>();
+    if (struct_size as usize) < need {
+        return Err(PluginError::new(
+            RV_ERR_ABI,
+            format!("{what}: struct_size {struct_size} is smaller than the {need} bytes of its struct; set it with sizeof"),
+        ));
+    }
+    Ok(())
+}
+
+/// The items of a host tensor list, its stamp and pointer checked.
+///
 /// # Safety
-/// `nt.name` must be NULL or a NUL-terminated string living as long as `nt`.
+/// `list.items` must be NULL or point to `list.count` named tensors valid for `'a`.
+pub(crate) unsafe fn list_items<'a>(
+    list: &'a RvTensorList,
+    what: &str,
+) -> PluginResult<&'a [RvNamedTensor]> {
+    check_stamp::<RvTensorList>(list.struct_size, what)?;
+    if list.count == 0 {
+        return Ok(&[]);
+    }
+    if list.items.is_null() {
+        return Err(PluginError::invalid(format!(
+            "{what}: items is NULL but count is {}",
+            list.count
+        )));
+    }
+    // SAFETY: non-NULL, `count` items valid for 'a (the caller).
+    Ok(unsafe { core::slice::from_raw_parts(list.items, list.count as usize) })
+}
+
+/// # Safety
+/// `nt.name` must be NULL or a NUL-terminated string valid for the borrow of `nt`.
 pub(crate) unsafe fn name_of(nt: &RvNamedTensor, index: usize) -> PluginResult<&str> {
     if nt.name.is_null() {
         return Err(PluginError::invalid(format!(
             "tensor #{index} has a NULL name"
         )));
     }
-    CStr::from_ptr(nt.name)
+    // SAFETY: non-NULL and NUL-terminated (the caller).
+    unsafe { CStr::from_ptr(nt.name) }
         .to_str()
         .map_err(|_| PluginError::invalid(format!("tensor #{index} has a name that is not UTF-8")))
 }

@@ -426,3 +426,40 @@ fn pixel_env_used_from_another_thread_is_a_clear_error() {
     assert_eq!(code, RV_ERR_IO);
     assert!(msg.contains("thread that created it"), "{msg}");
 }
+
+#[test]
+fn an_unstamped_observation_struct_is_refused_before_stepping() {
+    let p = Plugin::load();
+    let mut env = p
+        .create("task = \"walker_walk\"\nimage_size = 0\nstate = true\n")
+        .unwrap();
+    let mut st = vec![0f32; 24];
+    env.reset(&mut [], &mut st).unwrap();
+    let before = st.clone();
+    let a = [0.5f32; 6];
+    for size in [0u32, 3, 8] {
+        let o = RvObs {
+            struct_size: size,
+            ..Instance::obs(&mut [], &mut st)
+        };
+        let mut r = RvStepResult::default();
+        let code = unsafe { env.p.vt.step.unwrap()(env.inst, a.as_ptr(), 6, &o, &mut r) };
+        assert_eq!(code, RV_ERR_ABI, "struct_size {size}");
+        let msg = env.last_error();
+        assert!(
+            msg.starts_with(&format!(
+                "obs: struct_size {size} is smaller than the 24 bytes"
+            )),
+            "{msg}"
+        );
+        assert_eq!(r, RvStepResult::default(), "no result written");
+        let o = RvObs {
+            struct_size: size,
+            ..Instance::obs(&mut [], &mut st)
+        };
+        assert_eq!(unsafe { env.p.vt.reset.unwrap()(env.inst, &o) }, RV_ERR_ABI);
+    }
+    assert_eq!(st, before, "a refused call must not touch the observation");
+    env.step(&a, &mut [], &mut st).unwrap();
+    assert_ne!(st, before, "the env still steps");
+}
