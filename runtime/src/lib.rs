@@ -5,6 +5,7 @@
 //! env's reward, or reward-free with an explorer ([`train::explore`]). The runtime never links
 //! MuJoCo or any explorer/planner code. [`agent`] serves a trained checkpoint to a host
 //! application (the step API).
+#![deny(unsafe_op_in_unsafe_fn)]
 
 pub mod agent;
 pub mod behavior;

@@ -51,7 +51,8 @@ unsafe fn string(p: *const c_char, what: &str) -> Result<String, String> {
     if p.is_null() {
         return Err(format!("{what} is NULL"));
     }
-    CStr::from_ptr(p)
+    // SAFETY: non-NULL and NUL-terminated (the caller).
+    unsafe { CStr::from_ptr(p) }
         .to_str()
         .map(str::to_owned)
         .map_err(|_| format!("{what} is not UTF-8"))
@@ -106,7 +107,8 @@ fn check_vtable(
 }
 
 /// # Safety
-/// `d` must come from a loaded library's entry.
+/// `d` must come from a loaded library's entry: its strings NUL-terminated, `inputs` holding
+/// `input_count` of them, and `vtable` the vtable of its kind, all valid for the process.
 unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, PluginError> {
     let bad = |id: Option<&str>, reason: String| PluginError::Descriptor {
         path: path.into(),
@@ -123,7 +125,8 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             ),
         ));
     }
-    let id = string(d.id, "id").map_err(|r| bad(None, r))?;
+    // SAFETY (the four strings): NULL or NUL-terminated, valid for the process (the caller).
+    let id = unsafe { string(d.id, "id") }.map_err(|r| bad(None, r))?;
     let idr = Some(id.as_str());
     if !is_reverse_dns(&id) {
         return Err(bad(
@@ -131,15 +134,15 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             "the id must be reverse-DNS, like `org.example.explorer.name`".into(),
         ));
     }
-    let version = string(d.version, "version").map_err(|r| bad(idr, r))?;
+    let version = unsafe { string(d.version, "version") }.map_err(|r| bad(idr, r))?;
     if !is_semver(&version) {
         return Err(bad(
             idr,
             format!("version `{version}` is not semantic (MAJOR.MINOR.PATCH)"),
         ));
     }
-    let name = string(d.name, "name").map_err(|r| bad(idr, r))?;
-    let description = string(d.description, "description").map_err(|r| bad(idr, r))?;
+    let name = unsafe { string(d.name, "name") }.map_err(|r| bad(idr, r))?;
+    let description = unsafe { string(d.description, "description") }.map_err(|r| bad(idr, r))?;
     let kind = Kind::from_code(d.kind).ok_or_else(|| {
         bad(
             idr,
@@ -154,7 +157,9 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
     }
     let mut inputs = Vec::with_capacity(d.input_count as usize);
     for i in 0..d.input_count as usize {
-        inputs.push(string(*d.inputs.add(i), "an input name").map_err(|r| bad(idr, r))?);
+        // SAFETY: `inputs` holds `input_count` strings (the caller).
+        let name = unsafe { string(*d.inputs.add(i), "an input name") };
+        inputs.push(name.map_err(|r| bad(idr, r))?);
     }
     if d.vtable.is_null() {
         return Err(bad(idr, "vtable is NULL".into()));
@@ -162,7 +167,8 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
     let f = d.flags;
     let vtable = match kind {
         Kind::Explorer => {
-            let v = &*(d.vtable as *const RvExplorerVtable);
+            // SAFETY: an explorer's vtable (the caller); check_vtable then checks its size.
+            let v = unsafe { &*(d.vtable as *const RvExplorerVtable) };
             check_vtable(
                 v.struct_size,
                 core::mem::size_of::<RvExplorerVtable>(),
@@ -197,7 +203,8 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             VtablePtr::Explorer(v)
         }
         Kind::Planner => {
-            let v = &*(d.vtable as *const RvPlannerVtable);
+            // SAFETY: as for explorers.
+            let v = unsafe { &*(d.vtable as *const RvPlannerVtable) };
             check_vtable(
                 v.struct_size,
                 core::mem::size_of::<RvPlannerVtable>(),
@@ -218,7 +225,8 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             VtablePtr::Planner(v)
         }
         Kind::Env => {
-            let v = &*(d.vtable as *const RvEnvVtable);
+            // SAFETY: as for explorers.
+            let v = unsafe { &*(d.vtable as *const RvEnvVtable) };
             check_vtable(
                 v.struct_size,
                 core::mem::size_of::<RvEnvVtable>(),

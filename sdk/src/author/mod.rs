@@ -381,7 +381,8 @@ macro_rules! export_plugins {
         ) -> *const $crate::RvPluginEntry {
             static ENTRY: ::std::sync::OnceLock<$crate::author::Entry> = ::std::sync::OnceLock::new();
             let entry = ENTRY.get_or_init(|| $crate::author::Entry::new(vec![$($crate::author::Decl::$kind::<$ty>()),+]));
-            $crate::author::entry_for(entry, host_abi_version, plugin_abi_version)
+            // SAFETY: the host passes NULL or a writable u32 (the ABI).
+            unsafe { $crate::author::entry_for(entry, host_abi_version, plugin_abi_version) }
         }
     };
 }

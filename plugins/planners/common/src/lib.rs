@@ -2,6 +2,7 @@
 //! iteration ([`Cem`]), its TOML config ([`CemConfig`]), the planner's seeded RNG ([`Rng`]) and
 //! state blob, and a harness that drives a planner plugin through its C vtable with a quadratic
 //! toy model ([`testing`]). An `rlib` only: each plugin crate carries its own descriptor.
+#![deny(unsafe_op_in_unsafe_fn)]
 
 mod cem;
 mod config;

@@ -96,7 +96,8 @@ unsafe extern "C" fn toy_evaluate(
     h: u32,
     out: *mut f32,
 ) -> RvStatus {
-    let toy = &mut *(data as *mut Toy);
+    // SAFETY: `data` is the harness's own Toy, exclusively borrowed for the call (`model_data`).
+    let toy = unsafe { &mut *(data as *mut Toy) };
     let (n, h) = (n as usize, h as usize);
     toy.evaluate_calls.push((n, h));
     if toy.fail {
@@ -107,8 +108,13 @@ unsafe extern "C" fn toy_evaluate(
         return RV_ERR_INVALID_ARGUMENT;
     }
     let ha = h * toy.a;
-    let actions = core::slice::from_raw_parts(actions, n * ha);
-    let out = core::slice::from_raw_parts_mut(out, n);
+    // SAFETY: the planner passes n sequences of h actions and room for n returns (rv_model_t).
+    let (actions, out) = unsafe {
+        (
+            core::slice::from_raw_parts(actions, n * ha),
+            core::slice::from_raw_parts_mut(out, n),
+        )
+    };
     if toy.first_candidates.is_none() {
         toy.first_candidates = Some(actions.to_vec());
     }
@@ -125,14 +131,16 @@ unsafe extern "C" fn toy_rollout(
     sample: u32,
     out: *mut f32,
 ) -> RvStatus {
-    let toy = &mut *(data as *mut Toy);
+    // SAFETY: as in toy_evaluate.
+    let toy = unsafe { &mut *(data as *mut Toy) };
     let (n, h) = (n as usize, h as usize);
     toy.rollout_calls.push((n, h, sample != 0));
     if h == 0 || h > toy.horizon {
         return RV_ERR_INVALID_ARGUMENT;
     }
     let ha = h * toy.a;
-    let out = core::slice::from_raw_parts_mut(out, n * ha);
+    // SAFETY: the planner passes room for n sequences of h actions (rv_model_t).
+    let out = unsafe { core::slice::from_raw_parts_mut(out, n * ha) };
     for seq in out.chunks_exact_mut(ha) {
         seq.copy_from_slice(&toy.policy[..ha]);
     }
@@ -260,8 +268,10 @@ impl VtPlanner {
     /// The state blob.
     pub fn save(&self) -> Result<Vec<u8>, CallError> {
         unsafe extern "C" fn write(ctx: *mut c_void, data: *const u8, len: usize) -> RvStatus {
-            let v = &mut *(ctx as *mut Vec<u8>);
-            v.extend_from_slice(core::slice::from_raw_parts(data, len));
+            // SAFETY: `ctx` is `out` below, and the plugin passes `len` readable bytes.
+            unsafe {
+                (*(ctx as *mut Vec<u8>)).extend_from_slice(core::slice::from_raw_parts(data, len))
+            };
             RV_OK
         }
         let mut out = Vec::new();
