@@ -72,7 +72,7 @@ fn finetune(snap: Option<&Path>, run: &Path, extra: &[&str]) -> (bool, String) {
         "--run",
         run.to_str().unwrap(),
     ];
-    if !extra.contains(&"--env") {
+    if !extra.contains(&"--env") && !extra.contains(&"--task") {
         args.extend(["--env", "pointmass"]);
     }
     if let Some(s) = snap {
@@ -190,6 +190,11 @@ fn snapshots_that_do_not_fit_are_refused_before_anything_starts() {
             "observes",
         ),
         (&["--env", "dmc:walker_run"], "pre-trained on the"),
+        (
+            &["--task", "walker_run"],
+            "--task walker_run names a DMC task, but the snapshot was pre-trained on the env plugin \
+             org.reverie.env.pointmass; fine-tune on that env with --env org.reverie.env.pointmass",
+        ),
     ];
     for (i, (extra, want)) in cases.iter().enumerate() {
         let run = root.path().join(format!("bad{i}"));

@@ -253,6 +253,13 @@ pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
     if let Some(snap) = &snapshot {
         // Before the env is built from a config of another domain.
         let (theirs, ours) = (snap.domain()?, cfg.domain()?);
+        if let (Some(task), true) = (&f.task, theirs.contains('.')) {
+            // A plugin id: the snapshot's env is not a DMC domain, which --task always names.
+            bail!(
+                "--task {task} names a DMC task, but the snapshot was pre-trained on the env \
+                 plugin {theirs}; fine-tune on that env with --env {theirs} instead"
+            );
+        }
         if theirs != ours {
             bail!(
                 "the snapshot was pre-trained on the {theirs} domain and cannot be fine-tuned on a \
