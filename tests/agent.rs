@@ -339,6 +339,18 @@ fn bad_checkpoints_options_observations_and_states_are_refused_by_name() {
     });
     let (k, m) = open_err(&newer, options("actor"));
     assert!(k == Checkpoint && m.contains("format 99"), "{m}");
+    let huge = rewrite("huge.safetensors", &|_, md| {
+        let mut cfg: serde_json::Value = serde_json::from_str(&md["config"]).unwrap();
+        cfg["agent"]["model"]["rssm"]["deter"] = (1u64 << 40).into();
+        md.insert("config".into(), cfg.to_string());
+    });
+    let (k, m) = open_err(&huge, options("actor"));
+    assert!(
+        k == Checkpoint
+            && m.contains("huge.safetensors: its stored config is invalid")
+            && m.contains("agent.model.rssm.deter = 1099511627776: must be in [1, 65536]"),
+        "{m}"
+    );
     let missing = rewrite("missing.safetensors", &|t, _| {
         t.retain(|(n, _)| !n.starts_with("rssm."))
     });

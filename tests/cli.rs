@@ -223,7 +223,7 @@ fn out_of_range_settings_are_refused_before_anything_starts() {
     for (set, says) in [
         (
             "train.batch_length=0",
-            "train.batch_length = 0: must be at least 2 (from --set train.batch_length=0)",
+            "train.batch_length = 0: must be in [2, 65536] (from --set train.batch_length=0)",
         ),
         (
             "agent.behavior.discount=1.5",

@@ -294,6 +294,9 @@ impl Agent {
         let meta = |key: &str| loaded.meta(key).map_err(|e| ck(format!("{name}: {e:#}")));
         let cfg: Config = serde_json::from_str(meta("config")?)
             .map_err(|e| ck(format!("{name}: metadata `config` does not parse: {e}")))?;
+        // A config edited or damaged in the file must fail by its key, not inside the model.
+        cfg.validate()
+            .map_err(|e| ck(format!("{name}: its stored config is invalid: {e}")))?;
         let obs: ObsSpace = serde_json::from_str(meta("obs_space")?)
             .map_err(|e| ck(format!("{name}: metadata `obs_space` does not parse: {e}")))?;
         let number = |key: &str| -> Result<u64, AgentError> {

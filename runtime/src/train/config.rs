@@ -363,6 +363,11 @@ impl Checks {
     fn at_least(&mut self, key: &str, v: u64, min: u64) {
         self.that(v >= min, key, v, &format!("must be at least {min}"));
     }
+    /// A size that allocates: within [min, max], so that products of sizes cannot overflow.
+    fn size(&mut self, key: &str, v: usize, min: usize, max: usize) {
+        let ok = (min..=max).contains(&v);
+        self.that(ok, key, v, &format!("must be in [{min}, {max}]"));
+    }
     /// `v` finite within [lo, hi] (`open_lo`: lo excluded).
     fn within(&mut self, key: &str, v: f64, lo: f64, hi: f64, open_lo: bool) {
         let ok = v.is_finite() && (if open_lo { v > lo } else { v >= lo }) && v <= hi;
@@ -386,10 +391,18 @@ impl Checks {
         }
     }
     fn mlp(&mut self, key: &str, m: &crate::model::MlpConfig) {
-        self.at_least(&format!("{key}.layers"), m.layers as u64, 1);
-        self.at_least(&format!("{key}.units"), m.units as u64, 1);
+        self.size(&format!("{key}.layers"), m.layers, 1, MAX_LAYERS);
+        self.size(&format!("{key}.units"), m.units, 1, MAX_WIDTH);
     }
 }
+
+/// Upper bounds of the sizes `validate` accepts: far above any model of the paper (units 400,
+/// deter 200, 32×32 latents, depth 48) and any batch a machine holds, and low enough that the
+/// products the model forms of them fit a `usize`.
+const MAX_WIDTH: usize = 1 << 16;
+const MAX_LAYERS: usize = 64;
+const MAX_LATENT: usize = 4096;
+const MAX_BATCH: usize = 1 << 16;
 
 impl Config {
     /// Checks every numeric setting against its range before anything is built, so a bad value
@@ -401,8 +414,8 @@ impl Config {
         let t = &self.train;
         c.at_least("train.num_train_frames", t.num_train_frames, 1);
         c.at_least("train.train_every_frames", t.train_every_frames, 1);
-        c.at_least("train.batch_size", t.batch_size as u64, 1);
-        c.at_least("train.batch_length", t.batch_length as u64, 2);
+        c.size("train.batch_size", t.batch_size, 1, MAX_BATCH);
+        c.size("train.batch_length", t.batch_length, 2, MAX_BATCH);
         c.at_least("train.log_every_updates", t.log_every_updates, 1);
         c.at_least("train.max_skipped_updates", t.max_skipped_updates, 1);
         c.at_least("replay.minlen", self.replay.minlen as u64, 1);
@@ -416,13 +429,13 @@ impl Config {
             ),
         );
         let m = &self.agent.model;
-        for (k, v) in [
-            ("deter", m.rssm.deter),
-            ("hidden", m.rssm.hidden),
-            ("stoch", m.rssm.stoch),
-            ("discrete", m.rssm.discrete),
+        for (k, v, max) in [
+            ("deter", m.rssm.deter, MAX_WIDTH),
+            ("hidden", m.rssm.hidden, MAX_WIDTH),
+            ("stoch", m.rssm.stoch, MAX_LATENT),
+            ("discrete", m.rssm.discrete, MAX_LATENT),
         ] {
-            c.at_least(&format!("agent.model.rssm.{k}"), v as u64, 1);
+            c.size(&format!("agent.model.rssm.{k}"), v, 1, max);
         }
         c.within("agent.model.rssm.ln_eps", m.rssm.ln_eps, 0.0, inf, true);
         for (part, depth, layers, units) in [
@@ -439,9 +452,24 @@ impl Config {
                 m.decoder.mlp_units,
             ),
         ] {
-            c.at_least(&format!("agent.model.{part}.cnn_depth"), depth as u64, 1);
-            c.at_least(&format!("agent.model.{part}.mlp_layers"), layers as u64, 1);
-            c.at_least(&format!("agent.model.{part}.mlp_units"), units as u64, 1);
+            c.size(
+                &format!("agent.model.{part}.cnn_depth"),
+                depth,
+                1,
+                MAX_WIDTH,
+            );
+            c.size(
+                &format!("agent.model.{part}.mlp_layers"),
+                layers,
+                1,
+                MAX_LAYERS,
+            );
+            c.size(
+                &format!("agent.model.{part}.mlp_units"),
+                units,
+                1,
+                MAX_WIDTH,
+            );
         }
         c.mlp("agent.model.reward_head", &m.reward_head);
         c.within("agent.model.kl.free", m.kl.free, 0.0, inf, false);
@@ -465,7 +493,7 @@ impl Config {
             false,
         );
         c.within("agent.behavior.actor_ent", b.actor_ent, 0.0, inf, false);
-        c.at_least("agent.behavior.imag_horizon", b.imag_horizon as u64, 2);
+        c.size("agent.behavior.imag_horizon", b.imag_horizon, 2, MAX_BATCH);
         c.within("agent.behavior.discount", b.discount, 0.0, 1.0, true);
         c.within(
             "agent.behavior.discount_lambda",
@@ -511,27 +539,27 @@ mod validate_tests {
             (
                 "[train]\nbatch_length = 0",
                 "train.batch_length = 0",
-                "at least 2",
+                "[2, 65536]",
             ),
             (
                 "[train]\nbatch_size = 0",
                 "train.batch_size = 0",
-                "at least 1",
+                "[1, 65536]",
             ),
             (
                 "[agent.model.rssm]\nstoch = 0",
                 "agent.model.rssm.stoch = 0",
-                "at least 1",
+                "[1, 4096]",
             ),
             (
                 "[agent.model.encoder]\nmlp_layers = 0",
                 "agent.model.encoder.mlp_layers = 0",
-                "at least 1",
+                "[1, 64]",
             ),
             (
                 "[agent.behavior]\nimag_horizon = 1",
                 "agent.behavior.imag_horizon = 1",
-                "at least 2",
+                "[2, 65536]",
             ),
             (
                 "[agent.model.opt]\nlr = -1.0",
@@ -557,6 +585,16 @@ mod validate_tests {
                 "[agent.behavior.actor_opt]\nbeta2 = 1.0",
                 "agent.behavior.actor_opt.beta2 = 1",
                 "[0, 1)",
+            ),
+            (
+                "[agent.model.rssm]\ndeter = 1099511627776",
+                "agent.model.rssm.deter = 1099511627776",
+                "[1, 65536]",
+            ),
+            (
+                "[agent.behavior.actor]\nunits = 70000",
+                "agent.behavior.actor.units = 70000",
+                "[1, 65536]",
             ),
             (
                 "[replay]\ncapacity = 10",
