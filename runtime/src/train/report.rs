@@ -115,6 +115,12 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
                     )))
                     .map_err(|e| anyhow!("{e}"))?;
             }
+            // A sparse curve (evaluations) gets its points marked, so each measurement shows.
+            if s.points.len() <= 40 {
+                chart
+                    .draw_series(s.points.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                    .map_err(|e| anyhow!("{e}"))?;
+            }
             let drawn = chart
                 .draw_series(LineSeries::new(s.points.iter().copied(), c.stroke_width(2)))
                 .map_err(|e| anyhow!("{e}"))?;
