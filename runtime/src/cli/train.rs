@@ -435,7 +435,7 @@ pub(super) fn plot(a: &PlotArgs) -> Result<()> {
         vec![(
             "return".to_string(),
             vec![
-                Series::line("eval (actor mean)", ev),
+                Series::line("eval (noise-free actor or planner)", ev),
                 Series::line("train episodes (moving avg 10)", smooth(&ep, 10)),
             ],
         )]

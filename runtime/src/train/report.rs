@@ -88,13 +88,19 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
             x1 = x0 + 1.0;
         }
         let pad = ((y1 - y0) * 0.05).max(1e-6);
+        // Headroom above the curves for the legend (upper right), a line per series.
+        let top = if text {
+            (y1 - y0).max(1e-6) * (0.08 + 0.09 * series.len() as f64)
+        } else {
+            pad
+        };
         let mut chart = ChartBuilder::on(area);
         chart.margin(12);
         if text {
             chart.x_label_area_size(35).y_label_area_size(60);
         }
         let mut chart = chart
-            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + top))
             .map_err(|e| anyhow!("{e}"))?;
         let mut mesh = chart.configure_mesh();
         if text {
@@ -135,7 +141,7 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
                 .configure_series_labels()
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
-                .position(SeriesLabelPosition::LowerRight)
+                .position(SeriesLabelPosition::UpperRight)
                 .draw()
                 .map_err(|e| anyhow!("{e}"))?;
         }
