@@ -1,7 +1,10 @@
 //! The step API allocates nothing per step after the first (which copies the weights into the
-//! host acting engine): a counting global allocator around `Agent::step`, for the actor on
-//! states and on pixels (whose convolutions run on `sgemm_unpacked`, which packs into the
-//! stack). Its own test binary, since the allocator counts the whole process.
+//! host engines and grows the model calls' buffers): a counting global allocator around
+//! `Agent::step`, for the actor on states and on pixels (whose convolutions run on
+//! `sgemm_unpacked`, which packs into the stack), and for the Dyna-MPC and MPPI plugins, whose
+//! model calls run on `kernels::imagine`. It counts the host's allocations (a Rust plugin
+//! library has its own allocator; the planners' CEM core allocates only at creation and in
+//! `save`). Its own test binary, since the allocator counts the whole process.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -36,10 +39,17 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-/// 200 steps (a reset halfway) of an agent on `file` after its first, counted.
-fn allocations_in_steps(file: &std::path::Path) -> usize {
+/// `steps` steps (a reset halfway) of an agent on `file` with `planner` and `threads` (0: the
+/// caller's thread and rayon's global pool) after its first, counted.
+fn allocations_in_steps(
+    file: &std::path::Path,
+    planner: &str,
+    steps: usize,
+    threads: usize,
+) -> usize {
     let opts = AgentOptions {
-        planner: Some("actor".into()),
+        planner: Some(planner.into()),
+        threads,
         plugin_path: vec![build_dir()],
         ..Default::default()
     };
@@ -65,8 +75,8 @@ fn allocations_in_steps(file: &std::path::Path) -> usize {
     ALLOCATIONS.store(0, Ordering::Relaxed);
     COUNTING.store(true, Ordering::Relaxed);
     let mut sum = 0.0;
-    for t in 0..200 {
-        if t == 100 {
+    for t in 0..steps {
+        if t == steps / 2 {
             agent.reset().unwrap();
         }
         sum += agent.step(obs).unwrap()[0];
@@ -78,14 +88,36 @@ fn allocations_in_steps(file: &std::path::Path) -> usize {
 
 // One test: the allocator counts the whole process, so nothing may run beside it.
 #[test]
-fn actor_steps_allocate_nothing_after_the_first() {
+fn steps_allocate_nothing_after_the_first() {
+    // One thread in rayon's global pool: the kernels then never hand work to a pool.
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build_global()
+        .unwrap();
     let dir = tempfile::tempdir().unwrap();
     for preset in ["tiny", "tiny-pixels"] {
         let file = train_tiny(&dir.path().join(preset), preset);
-        assert_eq!(
-            allocations_in_steps(&file),
-            0,
-            "heap allocations in 200 steps at {preset}"
-        );
+        for (planner, steps) in [("actor", 200), ("dyna_mpc", 20), ("mppi", 6)] {
+            assert_eq!(
+                allocations_in_steps(&file, planner, steps, 0),
+                0,
+                "heap allocations in {steps} steps with {planner} at {preset}"
+            );
+        }
     }
+    // On a pool of two threads each step enters the pool once (`ThreadPool::install`), and
+    // rayon's injection queue allocates a block per 63 entries (products split inside the pool
+    // allocate nothing: runtime/nn/tests/imagine_alloc.rs). Counted: 2 in 64 steps on a quiet
+    // machine, 3 beside the pixel smoke test and two training runs (an allocation inside rayon
+    // under load, not traced); products that allocate per call (the `gemm` crate's packing)
+    // would count hundreds per step.
+    let file = dir.path().join("tiny/ckpt");
+    let latest = std::fs::read_to_string(file.join("LATEST")).unwrap();
+    let file = file.join(latest.trim()).join("agent.safetensors");
+    let steps = 64;
+    let n = allocations_in_steps(&file, "dyna_mpc", steps, 2);
+    assert!(
+        n <= steps / 8,
+        "{n} allocations in {steps} steps on 2 threads"
+    );
 }

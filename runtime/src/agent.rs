@@ -42,7 +42,7 @@ use crate::model::{ObsSpace, State};
 use crate::plugin::{default_search_path, Kind, Planner, PluginError, Registry};
 use crate::train::dreamer::{ActState, CandleActState, Dreamer};
 use crate::train::obs::hwc_to_chw_into;
-use crate::train::plan::{plan_step, planner_id};
+use crate::train::plan::{plan_step, plan_step_host, planner_id};
 use crate::train::Config;
 
 /// The actor planner's id: the actor acts on the host engine, without a plugin call.
@@ -68,7 +68,8 @@ pub struct AgentOptions {
     pub planner_config: Option<String>,
     /// Seed of the latent samples and of each slot's planner.
     pub seed: u64,
-    /// 0: steps run on the caller's thread and rayon pool; n: on a pool of n threads.
+    /// 0: steps run on the caller's thread and rayon's global pool (a planner step enters that pool
+    /// once when it has several threads); n: on a pool of n threads.
     pub threads: usize,
     /// Anytime planning budget per step, in milliseconds.
     pub budget_ms: Option<f64>,
@@ -358,7 +359,7 @@ impl Agent {
                     })?;
                 Some(p)
             };
-            let act = if instance.is_none() && kernels::enabled() {
+            let act = if kernels::enabled() {
                 dreamer.initial_act_state_host()
             } else {
                 dreamer.initial_act_state_candle()
@@ -467,9 +468,22 @@ impl Agent {
                 self.pool = Some(pool);
                 r?
             }
+            // A planner's products split over rayon's pool: entering the global pool once per
+            // step keeps the splits on the workers' own queues, where they allocate nothing (from
+            // outside, each split is handed over through rayon's injection queue, which
+            // allocates a block per 63 jobs: two or three per planner step).
+            None if self.plans_in_parallel() => rayon::scope(|_| self.step_slots(&obs, started))?,
             None => self.step_slots(&obs, started)?,
         }
         Ok(&self.actions)
+    }
+
+    /// Whether a step plans through a plugin on a rayon pool of several threads that the caller's
+    /// thread is not part of.
+    fn plans_in_parallel(&self) -> bool {
+        self.slots.iter().any(|s| s.planner.is_some())
+            && rayon::current_num_threads() > 1
+            && rayon::current_thread_index().is_none()
     }
 
     /// Checks an observation batch against the spec: kind, size, finite values.
@@ -586,6 +600,11 @@ impl Agent {
                     .act_host(input, first, l, *explore, rng)
                     .map_err(|e| step_error(e.into()))?;
                 out.copy_from_slice(&l.action);
+            }
+            (ActState::Host(l), Some(p)) => {
+                let step = (&input[..], first);
+                plan_step_host(dreamer, p, *use_value, step, l, *explore, rng, budget, out)
+                    .map_err(step_error)?
             }
             (act, planner) => {
                 let t = input_tensor(input, &spec.obs).map_err(|e| step_error(e.into()))?;

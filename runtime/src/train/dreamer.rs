@@ -2,7 +2,9 @@
 //! (seed-code §15) and acting (seed-code §6.6).
 
 use candle_core::{Device, Result, Tensor};
-use reverie_nn::kernels::act::{ActLatent, ActLayers, ActNet, EncoderLayers};
+use reverie_nn::kernels::act::{ActLatent, ActLayers, ActNet, ActorNet, EncoderLayers};
+use reverie_nn::kernels::imagine::ImagineNet;
+use reverie_nn::kernels::plan::{ImagNet, MlpNet};
 use reverie_nn::kernels::{self, with_f32};
 use reverie_nn::norm::StreamNorm;
 use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
@@ -155,6 +157,9 @@ pub struct Dreamer {
     act_net: Option<ActNet>,
     /// Whether the weights changed since `act_net` copied them.
     act_net_stale: bool,
+    /// The host kernels of a planner's model calls, and whether the weights changed since.
+    imagine_net: Option<ImagineNet>,
+    imagine_net_stale: bool,
 }
 
 impl Dreamer {
@@ -199,8 +204,11 @@ impl Dreamer {
             let (actor, critic, _) = heads(&mut vb, wm.feat_dim())?;
             (wm, actor, critic)
         };
-        // The slow critic starts as a copy of the critic (the reference builds it separately and
-        // copies the critic into it at update 0).
+        // The slow critic starts as a copy of the critic. The reference builds it as an independent
+        // network and copies the critic's weights into it at update 0 (after that update's steps)
+        // and then every `slow_target_update` (100) updates, fraction 1: a hard copy, as `update`
+        // does. Copying here too means the first update's targets use the critic's initial
+        // weights rather than an independent initialisation.
         store.copy_prefix("critic.", "critic_slow.")?;
         let (wm_frozen, actor_frozen, slow_critic) = {
             let mut vb = Vb::frozen(&mut store, dev);
@@ -240,6 +248,8 @@ impl Dreamer {
             updates: 0,
             act_net: None,
             act_net_stale: false,
+            imagine_net: None,
+            imagine_net_stale: false,
         })
     }
 
@@ -448,6 +458,7 @@ impl Dreamer {
     /// after every optimiser step; call it after changing the variables any other way).
     pub fn weights_changed(&mut self) {
         self.act_net_stale = true;
+        self.imagine_net_stale = true;
     }
 
     /// The state before the first `act`: the host engine's unless `REVERIE_KERNELS=0`.
@@ -501,6 +512,49 @@ impl Dreamer {
         }
         self.act_net_stale = false;
         Ok(self.act_net.as_mut().expect("built above"))
+    }
+
+    /// The host kernels of a planner's model calls with the current weights: the frozen prior,
+    /// reward head and actor, and the slow critic.
+    pub fn imagine_net(&mut self) -> Result<&mut ImagineNet> {
+        let (r, actor) = (&self.wm_frozen.rssm, &self.actor_frozen);
+        let (groups, classes) = (r.cfg.stoch, r.cfg.discrete);
+        match &mut self.imagine_net {
+            Some(net) if self.imagine_net_stale => {
+                net.prior
+                    .copy_from(&r.img_in, &r.cell, &r.img_out, &r.img_dist)?;
+                net.reward.copy_from(&self.wm_frozen.reward)?;
+                net.critic.copy_from(&self.slow_critic)?;
+                let min_std = actor.min_std as f32;
+                net.actor
+                    .copy_from(&actor.mlp, &actor.mean, &actor.std, min_std)?;
+            }
+            Some(_) => {}
+            None => {
+                let prior =
+                    ImagNet::new(&r.img_in, &r.cell, &r.img_out, &r.img_dist, groups, classes)?;
+                let actor =
+                    ActorNet::new(&actor.mlp, &actor.mean, &actor.std, actor.min_std as f32)?;
+                let reward = MlpNet::new(&self.wm_frozen.reward)?;
+                let critic = MlpNet::new(&self.slow_critic)?;
+                self.imagine_net = Some(ImagineNet::new(prior, reward, critic, actor));
+            }
+        }
+        self.imagine_net_stale = false;
+        Ok(self.imagine_net.as_mut().expect("built above"))
+    }
+
+    /// The posterior update of a host engine step (from `obs` and `s.action`, the last action
+    /// taken), without choosing an action: a planner chooses it from `s` and writes `s.action`.
+    pub fn observe_host(
+        &mut self,
+        obs: &[f32],
+        is_first: bool,
+        s: &mut ActLatent,
+        rng: &mut Rng,
+    ) -> Result<()> {
+        self.act_net()?.observe(obs, is_first, rng, s);
+        Ok(())
     }
 
     /// One acting step: posterior update from `obs` (a single pre-processed observation with a
@@ -589,7 +643,7 @@ impl Dreamer {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::model::{DecoderConfig, EncoderConfig, MlpConfig, RssmConfig};
 
@@ -627,7 +681,7 @@ mod tests {
         cfg
     }
 
-    fn random_batch(rng: &mut Rng, obs: &ObsSpace, b: usize, t: usize, a: usize) -> Batch {
+    pub fn random_batch(rng: &mut Rng, obs: &ObsSpace, b: usize, t: usize, a: usize) -> Batch {
         let dev = Device::Cpu;
         let obs = match obs {
             ObsSpace::Pixels {
@@ -909,20 +963,61 @@ mod tests {
         });
     }
 
+    /// Acting, on both paths: evaluation is deterministic for a seed, follows the observation,
+    /// and exploring samples around it (|a| <= 1 needs no test: tanh and the clamp give it).
     #[test]
-    fn acting_returns_bounded_actions() {
+    fn acting_is_seeded_follows_the_observation_and_explores() {
         let dev = Device::Cpu;
         let mut rng = Rng::new(1);
         let obs = ObsSpace::State { dim: 3 };
         let mut agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
-        let mut st = agent.initial_act_state().unwrap();
-        for i in 0..5 {
-            let o = rng.normal_tensor((1, 3), &dev).unwrap();
-            let a = agent
-                .act(&o, i == 0, &mut st, i % 2 == 0, &mut rng)
-                .unwrap();
-            assert_eq!(a.len(), 2);
-            assert!(a.iter().all(|x| x.abs() < 1.0));
+        // An untrained posterior is near uniform, so the same draws often pick the same latents
+        // for different observations: far-apart inputs over 20 steps (8 of the 20 actions differ).
+        let inputs: Vec<Tensor> = (0..20)
+            .map(|_| {
+                rng.normal_tensor((1, 3), &dev)
+                    .unwrap()
+                    .affine(5.0, 0.0)
+                    .unwrap()
+            })
+            .collect();
+        let flipped: Vec<Tensor> = inputs
+            .iter()
+            .map(|o| o.affine(-1.0, 0.0).unwrap())
+            .collect();
+        for host in [true, false] {
+            // 20 steps from a fresh state and draws seeded 7.
+            let run = |agent: &mut Dreamer, inputs: &[Tensor], explore: bool| {
+                let mut st = if host {
+                    agent.initial_act_state_host().unwrap()
+                } else {
+                    agent.initial_act_state_candle().unwrap()
+                };
+                let mut draws = Rng::new(7);
+                let actions: Vec<Vec<f32>> = inputs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, o)| agent.act(o, i == 0, &mut st, explore, &mut draws).unwrap())
+                    .collect();
+                assert!(actions.iter().all(|a| a.len() == 2));
+                actions
+            };
+            let eval = run(&mut agent, &inputs, false);
+            assert_eq!(
+                eval,
+                run(&mut agent, &inputs, false),
+                "host {host}: eval not seeded"
+            );
+            assert_ne!(
+                eval,
+                run(&mut agent, &flipped, false),
+                "host {host}: actions ignore the observation"
+            );
+            let explore = run(&mut agent, &inputs, true);
+            assert!(
+                eval.iter().zip(&explore).all(|(e, x)| e != x),
+                "host {host}: an exploring action equals the eval one: {eval:?} vs {explore:?}"
+            );
         }
     }
 }

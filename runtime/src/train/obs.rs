@@ -105,7 +105,6 @@ mod tests {
             state: vec![],
             action: vec![0.0; 2],
             reward: vec![0.0],
-            discount: vec![1.0],
             is_first: vec![1.0],
             context: vec![],
         };

@@ -7,11 +7,19 @@
 //!   behaviour) bootstrapped from v_H, and R_1 returned (r_0, the start's, is dropped: every
 //!   action influences R_1). Without a value (`use_value` false, MPPI): Σ r_1..r_H.
 //! * `policy_rollout` rolls the actor for H steps (sampled or its mean) and returns its actions.
+//!
+//! Two implementations: [`KernelModel`] on the host kernels (`reverie_nn::kernels::imagine`,
+//! preallocated, the latents as indices), which acting on the host engine uses, and
+//! [`DreamerModel`] on candle ops, for the candle acting path (`REVERIE_KERNELS=0`, skill agents).
+//! On the same posterior and random stream both give the same numbers.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::{Tensor, D};
+use reverie_nn::kernels::act::ActLatent;
+use reverie_nn::kernels::imagine::ImagineNet;
+use reverie_nn::kernels::with_f32;
 use reverie_nn::Rng;
 
 use super::dreamer::{ActState, CandleActState, Dreamer};
@@ -31,10 +39,11 @@ pub fn planner_id(name: &str) -> String {
 
 /// One acting step through a planner plugin: the posterior update from `obs`, a plan on the
 /// world model from it (`use_value`: the slow critic bootstraps `evaluate`) within `budget`
-/// into `action` `[A]`, and the action recorded for the next update.
+/// into `action` `[A]`, and the action recorded for the next update. Runs on the path `act`
+/// belongs to.
 #[allow(clippy::too_many_arguments)]
 pub fn plan_step(
-    agent: &Dreamer,
+    agent: &mut Dreamer,
     planner: &mut Planner,
     use_value: bool,
     (obs, first): (&Tensor, bool),
@@ -44,21 +53,100 @@ pub fn plan_step(
     budget: Option<Duration>,
     action: &mut [f32],
 ) -> Result<()> {
-    let ActState::Candle(c) = act else {
-        bail!("planning needs the candle acting state (Dreamer::initial_act_state_candle)");
+    match act {
+        ActState::Host(s) => with_f32(obs, |o| {
+            let step = (o, first);
+            plan_step_host(
+                agent, planner, use_value, step, s, explore, rng, budget, action,
+            )
+        })?,
+        ActState::Candle(c) => {
+            let started = Instant::now();
+            agent.observe(obs, first, c, rng)?;
+            let CandleActState {
+                latent, context, ..
+            } = &*c;
+            let mut model =
+                DreamerModel::new(agent, latent.clone(), context.clone(), rng, use_value);
+            let left = budget.map(|b| b.saturating_sub(started.elapsed()));
+            planner.plan(&mut model, explore, left, action)?;
+            Ok(agent.took(c, action)?)
+        }
+    }
+}
+
+/// [`plan_step`] on the host engine from a pre-processed observation (C·H·W pixels or the state
+/// vector): allocates nothing once the buffers have the planner's sizes.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_step_host(
+    agent: &mut Dreamer,
+    planner: &mut Planner,
+    use_value: bool,
+    (obs, first): (&[f32], bool),
+    s: &mut ActLatent,
+    explore: bool,
+    rng: &mut Rng,
+    budget: Option<Duration>,
+    action: &mut [f32],
+) -> Result<()> {
+    let started = Instant::now();
+    agent.observe_host(obs, first, s, rng)?;
+    let b = &agent.cfg.behavior;
+    let value = use_value.then_some((b.discount as f32, b.discount_lambda as f32));
+    let mut model = KernelModel {
+        net: agent.imagine_net()?,
+        start: s,
+        noise: rng,
+        value,
     };
-    let started = std::time::Instant::now();
-    agent.observe(obs, first, c, rng)?;
-    let CandleActState {
-        latent, context, ..
-    } = &*c;
-    let mut model = DreamerModel::new(agent, latent.clone(), context.clone(), rng, use_value);
     let left = budget.map(|b| b.saturating_sub(started.elapsed()));
     planner.plan(&mut model, explore, left, action)?;
-    agent.took(c, action)?;
+    s.action.copy_from_slice(action);
     Ok(())
 }
 
+/// The model calls on the host kernels, from a host acting state's posterior.
+pub struct KernelModel<'a> {
+    pub net: &'a mut ImagineNet,
+    pub start: &'a ActLatent,
+    pub noise: &'a mut Rng,
+    /// (γ, λ) when the slow critic bootstraps `evaluate`.
+    pub value: Option<(f32, f32)>,
+}
+
+impl PlanningModel for KernelModel<'_> {
+    fn action_dim(&self) -> usize {
+        self.net.action_dim()
+    }
+
+    fn evaluate(
+        &mut self,
+        actions: &[f32],
+        n: usize,
+        horizon: usize,
+        returns: &mut [f32],
+    ) -> Result<(), String> {
+        let start = (&self.start.deter[..], &self.start.stoch[..]);
+        self.net
+            .evaluate(start, actions, n, horizon, self.value, self.noise, returns)
+            .map_err(|e| format!("the world model's evaluate failed: {e}"))
+    }
+
+    fn policy_rollout(
+        &mut self,
+        n: usize,
+        horizon: usize,
+        sample: bool,
+        actions: &mut [f32],
+    ) -> Result<(), String> {
+        let start = (&self.start.deter[..], &self.start.stoch[..]);
+        self.net
+            .policy_rollout(start, n, horizon, sample, self.noise, actions)
+            .map_err(|e| format!("the world model's policy rollout failed: {e}"))
+    }
+}
+
+/// The model calls on candle ops, from a candle acting state's posterior.
 pub struct DreamerModel<'a> {
     agent: &'a Dreamer,
     /// (1, ...) the current posterior.
@@ -184,5 +272,111 @@ impl PlanningModel for DreamerModel<'_> {
             .map_err(|e| format!("the world model's policy rollout failed: {e}"))?;
         actions.copy_from_slice(&v);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ObsSpace;
+    use crate::train::dreamer::tests::{random_batch, tiny_cfg};
+    use candle_core::Device;
+
+    fn close(a: &[f32], b: &[f32], what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (x, y) in a.iter().zip(b) {
+            assert!(
+                (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                "{what}: {a:?} vs {b:?}"
+            );
+        }
+    }
+
+    /// The kernel model gives the candle model's returns and actions, and draws the same random
+    /// numbers, from the same posterior: evaluate with and without the value, policy rollouts
+    /// sampled and not, twice in a row (the second call reuses the buffers).
+    #[test]
+    fn kernel_model_calls_match_the_candle_model() {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(4);
+        let obs = ObsSpace::State { dim: 5 };
+        let mut agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
+        // Trained once so that the reward head and the critics are not at their initial zeros.
+        let batch = random_batch(&mut rng, &obs, 2, 4, 2);
+        agent.update(&batch, &mut rng).unwrap();
+        let mut host = agent.initial_act_state_host().unwrap();
+        let mut cand = agent.initial_act_state_candle().unwrap();
+        let (ActState::Host(h), ActState::Candle(c)) = (&mut host, &mut cand) else {
+            unreachable!()
+        };
+        let (mut rng_k, mut rng_c) = (Rng::new(8), Rng::new(8));
+        for first in [true, false] {
+            let o = rng.normal_tensor((1, 5), &dev).unwrap();
+            let x: Vec<f32> = o.flatten_all().unwrap().to_vec1().unwrap();
+            agent.observe_host(&x, first, h, &mut rng_k).unwrap();
+            agent.observe(&o, first, c, &mut rng_c).unwrap();
+            let a = [0.3f32, -0.7];
+            h.action.copy_from_slice(&a);
+            agent.took(c, &a).unwrap();
+        }
+        let (gamma, lambda) = (
+            agent.cfg.behavior.discount as f32,
+            agent.cfg.behavior.discount_lambda as f32,
+        );
+        let (n, hz) = (7, 4);
+        for round in 0..2 {
+            let actions = rng.uniform_vec(n * hz * 2, -1.0, 1.0);
+            for use_value in [true, false] {
+                let (mut rk, mut rc) = (vec![0.0; n], vec![0.0; n]);
+                let mut km = KernelModel {
+                    net: agent.imagine_net().unwrap(),
+                    start: h,
+                    noise: &mut rng_k,
+                    value: use_value.then_some((gamma, lambda)),
+                };
+                km.evaluate(&actions, n, hz, &mut rk).unwrap();
+                let (latent, context) = (c.latent.clone(), c.context.clone());
+                let mut cm = DreamerModel::new(&agent, latent, context, &mut rng_c, use_value);
+                cm.evaluate(&actions, n, hz, &mut rc).unwrap();
+                close(
+                    &rk,
+                    &rc,
+                    &format!("round {round}, value {use_value}: returns"),
+                );
+                assert!(
+                    rk.iter().any(|&v| (v - rk[0]).abs() > 1e-6),
+                    "returns differ between sequences: {rk:?}"
+                );
+                assert_eq!(rng_k.state(), rng_c.state(), "evaluate's draws");
+            }
+            for sample in [true, false] {
+                let (mut ak, mut ac) = (vec![0.0; n * hz * 2], vec![0.0; n * hz * 2]);
+                let mut km = KernelModel {
+                    net: agent.imagine_net().unwrap(),
+                    start: h,
+                    noise: &mut rng_k,
+                    value: None,
+                };
+                km.policy_rollout(n, hz, sample, &mut ak).unwrap();
+                let (latent, context) = (c.latent.clone(), c.context.clone());
+                let mut cm = DreamerModel::new(&agent, latent, context, &mut rng_c, false);
+                cm.policy_rollout(n, hz, sample, &mut ac).unwrap();
+                close(
+                    &ak,
+                    &ac,
+                    &format!("round {round}, sample {sample}: actions"),
+                );
+                assert_eq!(rng_k.state(), rng_c.state(), "policy_rollout's draws");
+            }
+        }
+        // A value needs two steps, on both paths.
+        let mut km = KernelModel {
+            net: agent.imagine_net().unwrap(),
+            start: h,
+            noise: &mut rng_k,
+            value: Some((gamma, lambda)),
+        };
+        let e = km.evaluate(&[0.0; 2], 1, 1, &mut [0.0]).unwrap_err();
+        assert!(e.contains("horizon of at least 2"), "{e}");
     }
 }

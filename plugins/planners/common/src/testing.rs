@@ -1,5 +1,5 @@
 //! Test support: drive a planner plugin through its C vtable, as the host does
-//! (runtime/src/plugin/instance.rs), with a toy model whose return is a known quadratic.
+//! (runtime/src/plugin/instance/planner.rs), with a toy model whose return is a known quadratic.
 
 use core::ffi::{c_char, c_void, CStr};
 use std::time::Duration;

@@ -47,6 +47,107 @@ pub struct ActLayers<'a> {
     pub min_std: f32,
 }
 
+/// The actor on the host: an ELU MLP on [one-hot stoch, deter] and its truncated-normal head,
+/// μ = tanh(mean), σ = 2·sigmoid(std/2) + min_std.
+#[derive(Clone, Debug)]
+pub struct ActorNet {
+    pub mlp: MlpNet,
+    pub mean: Dense,
+    pub std: Dense,
+    pub min_std: f32,
+}
+
+/// The scratch of [`ActorNet::act`] over m rows.
+#[derive(Clone, Debug, Default)]
+pub struct ActorScratch {
+    rows: usize,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+    mu: Vec<f32>,
+    sd: Vec<f32>,
+}
+
+impl ActorScratch {
+    /// Grows the buffers to m rows of `net` (allocates only when m exceeds every earlier size).
+    pub fn ensure(&mut self, net: &ActorNet, m: usize) {
+        if m <= self.rows {
+            return;
+        }
+        let (u, a) = (net.mlp.units(), net.mean.n);
+        self.h1.resize(m * u, 0.0);
+        self.h2.resize(m * u, 0.0);
+        self.mu.resize(m * a, 0.0);
+        self.sd.resize(m * a, 0.0);
+        self.rows = m;
+    }
+}
+
+impl ActorNet {
+    pub fn new(mlp: &Mlp, mean: &Linear, std: &Linear, min_std: f32) -> Result<Self> {
+        Ok(ActorNet {
+            mlp: MlpNet::new(mlp)?,
+            mean: Dense::from_linear(mean)?,
+            std: Dense::from_linear(std)?,
+            min_std,
+        })
+    }
+
+    /// Copies the weights of layers of the same shapes (no allocation).
+    pub fn copy_from(
+        &mut self,
+        mlp: &Mlp,
+        mean: &Linear,
+        std: &Linear,
+        min_std: f32,
+    ) -> Result<()> {
+        self.mlp.copy_from(mlp)?;
+        self.mean.copy_from(mean)?;
+        self.std.copy_from(std)?;
+        self.min_std = min_std;
+        Ok(())
+    }
+
+    /// Actions `out` (m × A) on the features [one-hot(idx), deter] of m rows: the mean, or with
+    /// `eps` (m × A standard normals) the sample μ + σ·ε clamped inside (−1, 1) as
+    /// [`TruncNormal`] samples. `s` is sized for at least m rows.
+    #[allow(clippy::too_many_arguments)]
+    pub fn act(
+        &self,
+        idx: &[u32],
+        deter: &[f32],
+        m: usize,
+        (groups, classes): (usize, usize),
+        eps: Option<&[f32]>,
+        s: &mut ActorScratch,
+        out: &mut [f32],
+    ) {
+        let a = self.mean.n;
+        let (mu, sd) = (&mut s.mu[..m * a], &mut s.sd[..m * a]);
+        let h = self
+            .mlp
+            .hidden_onehot(idx, deter, m, groups, classes, &mut s.h1, &mut s.h2);
+        self.mean.affine(h, m, mu);
+        match eps {
+            None => {
+                for (o, &v) in out.iter_mut().zip(&*mu) {
+                    *o = tanh(v);
+                }
+            }
+            Some(eps) => {
+                self.std.affine(h, m, sd);
+                let (lo, hi) = (
+                    (-1.0 + TruncNormal::EPS) as f32,
+                    (1.0 - TruncNormal::EPS) as f32,
+                );
+                for (((o, &m), &sv), &e) in out.iter_mut().zip(&*mu).zip(&*sd).zip(eps) {
+                    let sv = 2.0 * sigmoid(0.5 * sv) + self.min_std;
+                    *o = (tanh(m) + sv * e).clamp(lo, hi);
+                }
+            }
+        }
+    }
+}
+
 /// A conv2d layer of one sample on the host.
 struct ConvNet {
     w: Vec<f32>,
@@ -76,10 +177,7 @@ pub struct ActNet {
     trans: DeterNet,
     obs_out: Dense,
     obs_dist: Dense,
-    actor: MlpNet,
-    mean: Dense,
-    std: Dense,
-    min_std: f32,
+    actor: ActorNet,
     embed: usize,
     /// Encoder activations (ping-pong) and the im2col scratch.
     enc: [Vec<f32>; 2],
@@ -91,10 +189,7 @@ pub struct ActNet {
     y: Vec<f32>,
     logits: Vec<f32>,
     u: Vec<f32>,
-    h1: Vec<f32>,
-    h2: Vec<f32>,
-    mu: Vec<f32>,
-    sd: Vec<f32>,
+    scratch: ActorScratch,
     eps: Vec<f32>,
 }
 
@@ -127,7 +222,7 @@ impl ActNet {
             }
         };
         let trans = DeterNet::new(l.img_in, l.cell, l.groups, l.classes)?;
-        let actor = MlpNet::new(l.actor)?;
+        let actor = ActorNet::new(l.actor, l.actor_mean, l.actor_std, l.min_std)?;
         let (d, stoch, a) = (trans.deter, l.groups * l.classes, trans.action);
         if l.obs_out.in_dim() != d + embed {
             bail!(
@@ -136,7 +231,8 @@ impl ActNet {
                 d + embed
             );
         }
-        let units = actor.units();
+        let mut scratch = ActorScratch::default();
+        scratch.ensure(&actor, 1);
         let mut net = ActNet {
             enc: [vec![0.0; enc_len], vec![0.0; enc_len]],
             cols: vec![0.0; cols_len],
@@ -147,19 +243,13 @@ impl ActNet {
             y: vec![0.0; l.obs_out.out_dim()],
             logits: vec![0.0; stoch],
             u: vec![0.0; stoch],
-            h1: vec![0.0; units],
-            h2: vec![0.0; units],
-            mu: vec![0.0; a],
-            sd: vec![0.0; a],
+            scratch,
             eps: vec![0.0; a],
             encoder,
             trans,
             obs_out: Dense::from_linear(l.obs_out)?,
             obs_dist: Dense::from_linear(l.obs_dist)?,
             actor,
-            mean: Dense::from_linear(l.actor_mean)?,
-            std: Dense::from_linear(l.actor_std)?,
-            min_std: l.min_std,
             embed,
         };
         net.copy_weights(l)?;
@@ -184,11 +274,8 @@ impl ActNet {
         self.trans.copy_from(l.img_in, l.cell)?;
         self.obs_out.copy_from(l.obs_out)?;
         self.obs_dist.copy_from(l.obs_dist)?;
-        self.actor.copy_from(l.actor)?;
-        self.mean.copy_from(l.actor_mean)?;
-        self.std.copy_from(l.actor_std)?;
-        self.min_std = l.min_std;
-        Ok(())
+        self.actor
+            .copy_from(l.actor, l.actor_mean, l.actor_std, l.min_std)
     }
 
     /// The state before the first observation (zeros, as `Rssm::initial`).
@@ -211,15 +298,26 @@ impl ActNet {
         rng: &mut Rng,
         s: &mut ActLatent,
     ) {
+        self.observe(obs, is_first, rng, s);
+        let eps = explore.then(|| {
+            rng.normal_fill(&mut self.eps);
+            &self.eps[..]
+        });
+        let shape = (self.trans.groups, self.trans.classes);
+        let (idx, deter) = (&s.stoch[..], &s.deter[..]);
+        self.actor
+            .act(idx, deter, 1, shape, eps, &mut self.scratch, &mut s.action);
+    }
+
+    /// The posterior update of a step, without choosing an action: `s.deter` and `s.stoch` from
+    /// `obs` and the last action `s.action` (zeroed with the state when `is_first`). A planner
+    /// then chooses the action from the new posterior and writes it into `s.action`.
+    pub fn observe(&mut self, obs: &[f32], is_first: bool, rng: &mut Rng, s: &mut ActLatent) {
         let ActNet {
             encoder,
             trans,
             obs_out,
             obs_dist,
-            actor,
-            mean,
-            std,
-            min_std,
             embed,
             enc,
             cols,
@@ -230,11 +328,7 @@ impl ActNet {
             y,
             logits,
             u,
-            h1,
-            h2,
-            mu,
-            sd,
-            eps,
+            ..
         } = self;
         if is_first {
             s.deter.fill(0.0);
@@ -271,25 +365,5 @@ impl ActNet {
         sample_idx(logits, u, trans.classes, &mut s.stoch);
         s.zero_stoch = false;
         s.deter.copy_from_slice(next);
-        // The actor on [stoch, deter]: μ = tanh(mean), σ = 2·sigmoid(std/2) + min_std.
-        let h = actor.hidden_onehot(&s.stoch, &s.deter, 1, trans.groups, trans.classes, h1, h2);
-        mean.affine(h, 1, mu);
-        std.affine(h, 1, sd);
-        if explore {
-            rng.normal_fill(eps);
-        }
-        let (lo, hi) = (
-            (-1.0 + TruncNormal::EPS) as f32,
-            (1.0 - TruncNormal::EPS) as f32,
-        );
-        for (((a, &m), &sv), &e) in s.action.iter_mut().zip(&*mu).zip(&*sd).zip(&*eps) {
-            let m = tanh(m);
-            *a = if explore {
-                let sv = 2.0 * sigmoid(0.5 * sv) + *min_std;
-                (m + sv * e).clamp(lo, hi)
-            } else {
-                m
-            };
-        }
     }
 }

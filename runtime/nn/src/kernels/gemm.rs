@@ -189,12 +189,136 @@ pub fn sgemm_unpacked(
     sgemm(m, n, k, dst, ld, true, Mat::rm(a, lda), Mat::rm(b, ldb));
 }
 
+/// Columns per panel of the AVX2 tiles (two 8-lane vectors).
+const PANEL: usize = 16;
+
+/// Rows of `a` per block of [`sgemm_prepacked`]: 192 rows of a 256-deep slice of `a` are
+/// 192 KiB, which stay in L2 while every panel of `b` passes over them.
+const PACKED_MB: usize = 192;
+
+/// A matrix `b` (k × n, row-major) laid out once for [`sgemm_prepacked`]: column panels of 16
+/// (zero-padded), each k rows deep and contiguous, so that any run of `b`'s rows is one slice
+/// of every panel and no product copies `b` again. Weights that many products share (a
+/// planner's model calls) are packed when they change, not per product as the `gemm` crate
+/// (which allocates its packing buffers on every call) or [`sgemm_unpacked`] (which copies
+/// its panels into the stack on every call) do.
+#[derive(Clone, Debug)]
+pub struct PackedB {
+    data: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+impl PackedB {
+    /// `b` packed, or None on CPUs without AVX2 and FMA (whose products use [`sgemm`]).
+    pub fn new(b: &[f32], k: usize, n: usize) -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            let mut p = PackedB {
+                data: vec![0.0; n.div_ceil(PANEL) * PANEL * k],
+                k,
+                n,
+            };
+            p.pack(b);
+            return Some(p);
+        }
+        let _ = (b, k, n);
+        None
+    }
+
+    /// Packs a `b` of the same shape again (no allocation).
+    pub fn pack(&mut self, b: &[f32]) {
+        let (k, n) = (self.k, self.n);
+        assert_eq!(
+            b.len(),
+            k * n,
+            "PackedB::pack: {} values for {k} × {n}",
+            b.len()
+        );
+        for (jp, panel) in self.data.chunks_exact_mut(PANEL * k.max(1)).enumerate() {
+            let (c0, w) = (jp * PANEL, (n - jp * PANEL).min(PANEL));
+            for (row, src) in panel.chunks_exact_mut(PANEL).zip(b.chunks_exact(n)) {
+                row[..w].copy_from_slice(&src[c0..c0 + w]);
+                row[w..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// `dst (m×n) += a (m×kk) · b[row0 .. row0 + kk, ..]` for row-major `a` (leading dimension
+/// `lda`) and the packed `b`, allocating nothing: `a` in blocks of 192 rows (`PACKED_MB`), the
+/// blocks spread over rayon's pool when the product is large (inside the pool the split
+/// allocates nothing; handing work to the pool from outside makes rayon allocate a queue block
+/// per 63 jobs).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_prepacked(
+    m: usize,
+    dst: &mut [f32],
+    ld: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    row0: usize,
+    kk: usize,
+) {
+    use rayon::prelude::*;
+    let n = b.n;
+    assert!(
+        row0 + kk <= b.k,
+        "sgemm_prepacked: rows {row0}..{} of {}",
+        row0 + kk,
+        b.k
+    );
+    if m == 0 || n == 0 || kk == 0 {
+        return;
+    }
+    check(dst.len(), m, n, ld, 1, "dst");
+    check(a.len(), m, kk, lda, 1, "lhs");
+    let (dst, a) = (&mut dst[..(m - 1) * ld + n], &a[..(m - 1) * lda + kk]);
+    let block = |(d, a): (&mut [f32], &[f32])| {
+        let rows = d.len().div_ceil(ld);
+        // SAFETY: PackedB exists only where AVX2 and FMA do; `d` and `a` hold `rows` rows of
+        // n and kk values (checked above, cut at row boundaries), and the packed panels hold
+        // b.k ≥ row0 + kk rows each.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            avx2::sgemm_packed(
+                rows,
+                n,
+                kk,
+                d.as_mut_ptr(),
+                ld,
+                a.as_ptr(),
+                lda,
+                &b.data,
+                b.k,
+                row0,
+            )
+        };
+    };
+    let threads = rayon::current_num_threads();
+    let par = threads > 1 && m * n * kk >= PAR_MACS;
+    let rows = if par {
+        PACKED_MB.min(m.div_ceil(threads))
+    } else {
+        PACKED_MB
+    };
+    if par && rows < m {
+        let blocks = dst.par_chunks_mut(rows * ld).zip(a.par_chunks(rows * lda));
+        blocks.for_each(block);
+    } else {
+        dst.chunks_mut(rows * ld)
+            .zip(a.chunks(rows * lda))
+            .for_each(block);
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
     use std::arch::x86_64::*;
 
-    /// Columns of `b` per panel (two vectors) and rows per panel (16 KiB on the stack).
-    const NC: usize = 16;
+    /// Columns of `b` per panel (two vectors) and rows per panel (16 KiB).
+    const NC: usize = super::PANEL;
     const KC: usize = 256;
 
     /// One tile: `dst[..MR, ..8·NV] += a[..MR, ..k] · panel[..k, ..8·NV]`, the panel's rows
@@ -202,7 +326,8 @@ mod avx2 {
     /// stored.
     ///
     /// # Safety
-    /// AVX2 and FMA; `dst` and `a` cover the tile's rows (and `dst` its unmasked lanes).
+    /// AVX2 and FMA; `dst` and `a` cover the tile's rows (and `dst` its unmasked lanes);
+    /// `panel` holds k rows of NC values.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn tile<const MR: usize, const NV: usize, const MASKED: bool>(
         k: usize,
@@ -210,15 +335,15 @@ mod avx2 {
         ld: usize,
         a: *const f32,
         lda: usize,
-        panel: &[f32; NC * KC],
+        panel: *const f32,
         last: __m256i,
     ) {
         let mut acc = [[_mm256_setzero_ps(); NV]; MR];
-        for (p, row) in panel.chunks_exact(NC).take(k).enumerate() {
+        for p in 0..k {
             let mut bv = [_mm256_setzero_ps(); NV];
             for (v, x) in bv.iter_mut().enumerate() {
-                // SAFETY: 8·v + 8 ≤ NC.
-                *x = unsafe { _mm256_loadu_ps(row.as_ptr().add(8 * v)) };
+                // SAFETY: row p < k of the panel, 8·v + 8 ≤ NC.
+                *x = unsafe { _mm256_loadu_ps(panel.add(p * NC + 8 * v)) };
             }
             for (r, accs) in acc.iter_mut().enumerate() {
                 // SAFETY: within the tile's rows of `a`, as the caller promised.
@@ -244,12 +369,69 @@ mod avx2 {
         }
     }
 
+    /// `dst[..m, ..w] += a[..m, ..kc] · panel[..kc, ..w]` for one panel (kc rows of NC values,
+    /// zero past w ≤ NC), in tiles of 6 rows × 16 columns or 8 × 8: at most 12 accumulators, the
+    /// panel's vectors and one broadcast in the 16 registers with one to spare (4 × 24 spills an
+    /// accumulator every iteration), and at least 8 accumulators in flight where the rows allow
+    /// (an FMA's latency is 4–5 cycles, with 2 issued per cycle).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `dst` and `a` cover (m×w, ld) and (m×kc, lda); `panel` holds kc × NC values.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panel_tiles(
+        m: usize,
+        w: usize,
+        kc: usize,
+        dst: *mut f32,
+        ld: usize,
+        a: *const f32,
+        lda: usize,
+        panel: *const f32,
+    ) {
+        let nv = w.div_ceil(8);
+        let tail = (w - 8 * (nv - 1)) as i32;
+        let last = _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(tail),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        );
+        let rows = [8, 6][nv - 1];
+        let mut i = 0;
+        while i < m {
+            let mr = (m - i).min(rows);
+            // SAFETY: the tile's rows i..i + mr lie within the matrices.
+            let (d, aa) = unsafe { (dst.add(i * ld), a.add(i * lda)) };
+            macro_rules! arms {
+                ($(($r:literal, $v:literal)),*) => {
+                    match (mr, nv, tail < 8) {
+                        $(($r, $v, false) => unsafe { tile::<$r, $v, false>(kc, d, ld, aa, lda, panel, last) },
+                          ($r, $v, true) => unsafe { tile::<$r, $v, true>(kc, d, ld, aa, lda, panel, last) },)*
+                        _ => unreachable!("tile {mr}×{nv}"),
+                    }
+                };
+            }
+            arms!(
+                (1, 1),
+                (2, 1),
+                (3, 1),
+                (4, 1),
+                (5, 1),
+                (6, 1),
+                (7, 1),
+                (8, 1),
+                (1, 2),
+                (2, 2),
+                (3, 2),
+                (4, 2),
+                (5, 2),
+                (6, 2)
+            );
+            i += mr;
+        }
+    }
+
     /// `b` is copied panel by panel (`KC` rows × `NC` columns, zero-padded) into a stack
-    /// buffer, so that the tiles stream it from L1 whatever `ldb` is; tiles are 6 rows × 16
-    /// columns or 8 × 8: at most 12 accumulators, the panel's vectors and one broadcast in the
-    /// 16 registers with one to spare (4 × 24 spills an accumulator every iteration), and at
-    /// least 8 accumulators in flight where the rows allow (an FMA's latency is 4–5 cycles,
-    /// with 2 issued per cycle).
+    /// buffer, so that the tiles stream it from L1 whatever `ldb` is.
     ///
     /// # Safety
     /// AVX2 and FMA; `dst`, `a` and `b` cover (m×n, ld), (m×k, lda) and (k×n, ldb).
@@ -267,18 +449,9 @@ mod avx2 {
         ldb: usize,
     ) {
         let mut panel = [0.0f32; NC * KC];
-        let mut j = 0;
-        while j < n {
+        for j in (0..n).step_by(NC) {
             let w = (n - j).min(NC);
-            let nv = w.div_ceil(8);
-            let tail = (w - 8 * (nv - 1)) as i32;
-            let last = _mm256_cmpgt_epi32(
-                _mm256_set1_epi32(tail),
-                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
-            );
-            let rows = [8, 6][nv - 1];
-            let mut p0 = 0;
-            while p0 < k {
+            for p0 in (0..k).step_by(KC) {
                 let kc = (k - p0).min(KC);
                 for (p, prow) in panel.chunks_exact_mut(NC).take(kc).enumerate() {
                     // SAFETY: row p0 + p < k of `b`, columns j..j + w ≤ n.
@@ -286,41 +459,46 @@ mod avx2 {
                     prow[..w].copy_from_slice(src);
                     prow[w..].fill(0.0);
                 }
-                let mut i = 0;
-                while i < m {
-                    let mr = (m - i).min(rows);
-                    // SAFETY: the tile at (i, j), depth p0.., lies within the matrices.
-                    let (d, aa) = unsafe { (dst.add(i * ld + j), a.add(i * lda + p0)) };
-                    macro_rules! arms {
-                        ($(($r:literal, $v:literal)),*) => {
-                            match (mr, nv, tail < 8) {
-                                $(($r, $v, false) => unsafe { tile::<$r, $v, false>(kc, d, ld, aa, lda, &panel, last) },
-                                  ($r, $v, true) => unsafe { tile::<$r, $v, true>(kc, d, ld, aa, lda, &panel, last) },)*
-                                _ => unreachable!("tile {mr}×{nv}"),
-                            }
-                        };
-                    }
-                    arms!(
-                        (1, 1),
-                        (2, 1),
-                        (3, 1),
-                        (4, 1),
-                        (5, 1),
-                        (6, 1),
-                        (7, 1),
-                        (8, 1),
-                        (1, 2),
-                        (2, 2),
-                        (3, 2),
-                        (4, 2),
-                        (5, 2),
-                        (6, 2)
-                    );
-                    i += mr;
-                }
-                p0 += kc;
+                // SAFETY: columns j..j + w and depth p0..p0 + kc lie within the matrices.
+                unsafe {
+                    let (d, aa) = (dst.add(j), a.add(p0));
+                    panel_tiles(m, w, kc, d, ld, aa, lda, panel.as_ptr())
+                };
             }
-            j += w;
+        }
+    }
+
+    /// As [`sgemm`] with `b` read from its packed panels (`packed`: panels of `k_total` rows of
+    /// NC values), rows row0..row0 + k of it; nothing is copied.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `dst` and `a` cover (m×n, ld) and (m×k, lda); `packed` holds
+    /// ceil(n / NC) panels of `k_total` ≥ row0 + k rows.
+    #[target_feature(enable = "avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn sgemm_packed(
+        m: usize,
+        n: usize,
+        k: usize,
+        dst: *mut f32,
+        ld: usize,
+        a: *const f32,
+        lda: usize,
+        packed: &[f32],
+        k_total: usize,
+        row0: usize,
+    ) {
+        for (jp, j) in (0..n).step_by(NC).enumerate() {
+            let w = (n - j).min(NC);
+            for p0 in (0..k).step_by(KC) {
+                let kc = (k - p0).min(KC);
+                let panel = &packed[(jp * k_total + row0 + p0) * NC..][..kc * NC];
+                // SAFETY: columns j..j + w and depth p0..p0 + kc lie within the matrices.
+                unsafe {
+                    let (d, aa) = (dst.add(j), a.add(p0));
+                    panel_tiles(m, w, kc, d, ld, aa, lda, panel.as_ptr())
+                };
+            }
         }
     }
 }
@@ -403,6 +581,51 @@ mod tests {
                 sgemm(m, n, k, &mut got, n, false, am, bm);
                 for (g, w) in got.iter().zip(&want) {
                     assert!((g - w).abs() < 1e-4 * (1.0 + w.abs()), "{g} vs {w}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn kernels_sgemm_prepacked_matches_naive_across_blocks_rows_and_threads() {
+        let mut rng = Rng::new(13);
+        // Row counts below, at and past a block (192), a product past PAR_MACS (split over the
+        // pool), a run of b's rows from an offset, padded leading dimensions and the last row's
+        // slice cut short; then b packed again in place.
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            for &(m, n, k, row0, kk) in &[
+                (5, 9, 4, 0, 4),
+                (192, 17, 33, 5, 20),
+                (400, 100, 130, 0, 130),
+                (537, 40, 300, 44, 256),
+            ] {
+                let Some(mut packed) = PackedB::new(&vec![0.0; k * n], k, n) else {
+                    return; // no AVX2/FMA: products use sgemm
+                };
+                let b = rng.normal_vec(k * n);
+                packed.pack(&b);
+                let (lda, ld) = (kk + 1, n + 3);
+                let a = rng.normal_vec((m - 1) * lda + kk);
+                let rows = &b[row0 * n..(row0 + kk) * n];
+                let want = naive(m, n, kk, Mat::rm(&a, lda), Mat::rm(rows, n));
+                let mut got = vec![0.5f32; (m - 1) * ld + n];
+                pool.install(|| sgemm_prepacked(m, &mut got, ld, &a, lda, &packed, row0, kk));
+                for i in 0..m {
+                    for j in 0..n {
+                        let (g, w) = (got[i * ld + j], want[i * n + j]);
+                        let tol = 1e-5 * (kk as f32).sqrt() * (1.0 + w.abs());
+                        assert!(
+                            (g - 0.5 - w).abs() < tol,
+                            "{m}×{n}×{kk} [{i},{j}]: {g} vs {w}"
+                        );
+                    }
+                    for j in n..ld.min(got.len() - i * ld) {
+                        assert_eq!(got[i * ld + j], 0.5, "padding written");
+                    }
                 }
             }
         }

@@ -16,7 +16,9 @@
 //!   straight-through Gumbel-max sample and KL, one op each;
 //! - [`plan::Planner`]: a no-autograd MPPI planning loop on preallocated buffers, with the
 //!   one-hot latents kept as indices (sparse Linears);
-//! - [`act::ActNet`]: the acting step (encoder, posterior update, actor) the same way.
+//! - [`act::ActNet`]: the acting step (encoder, posterior update, actor) the same way;
+//! - [`imagine::ImagineNet`]: the model calls of a planner plugin (`evaluate`,
+//!   `policy_rollout`) the same way.
 //!
 //! Every op is tested against candle's own ops on random shapes, forward and backward.
 //!
@@ -32,6 +34,7 @@ pub mod cat;
 pub mod conv;
 pub mod elu;
 pub mod gemm;
+pub mod imagine;
 pub mod linear;
 pub mod math;
 pub mod plan;

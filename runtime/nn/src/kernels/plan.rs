@@ -1,5 +1,12 @@
 //! An inference path with no autograd for Dyna-MPC-shaped planning (issue 5, item 4).
 //!
+//! Its building blocks ([`Dense`], [`DeterNet`], [`ImagNet::prior_step`], [`MlpNet`]) are what
+//! the acting engine ([`super::act`]) and the planner plugins' model calls
+//! ([`super::imagine`]) run on. [`Planner`] is the W4 workload of
+//! `../shared/bench/torch_reference.py` on them, the loop that benchmark times against its
+//! PyTorch twin (`cargo bench -p reverie-nn --bench kernels -- w4`); the plugins plan with
+//! their own CEM core instead.
+//!
 //! [`Planner::plan`] runs MPPI / CEM over N candidate action sequences of horizon H: each
 //! iteration samples actions, rolls all N latents through the RSSM prior (LN-GRU + prior head +
 //! one-hot sample), scores them with the reward MLP on all H·N features plus γ^H·critic(last),
@@ -16,7 +23,7 @@
 use candle_core::{Result, Tensor};
 
 use super::elu::elu1;
-use super::gemm::{sgemm_par, Mat};
+use super::gemm::{sgemm_par, sgemm_prepacked, Mat, PackedB};
 use super::math::{argmax, dispatch, ln_pos};
 use super::rnn::{gates_fwd, ln_fwd};
 use super::with_f32;
@@ -42,13 +49,15 @@ pub(super) fn copy_into(t: &Tensor, dst: &mut [f32]) -> Result<()> {
     Ok(())
 }
 
-/// A Linear's weights on the host: w (k × n) row-major, b (n).
+/// A Linear's weights on the host: w (k × n) row-major, b (n), and w packed for the GEMM tiles
+/// (None on CPUs without AVX2 and FMA).
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub w: Vec<f32>,
     pub b: Vec<f32>,
     pub k: usize,
     pub n: usize,
+    packed: Option<PackedB>,
 }
 
 impl Dense {
@@ -58,8 +67,10 @@ impl Dense {
             Some(b) => host(b)?,
             None => vec![0.0; n],
         };
+        let w = host(&l.w)?;
         Ok(Dense {
-            w: host(&l.w)?,
+            packed: PackedB::new(&w, k, n),
+            w,
             b,
             k,
             n,
@@ -69,6 +80,9 @@ impl Dense {
     /// Copies the weights of a Linear of the same shape (no allocation).
     pub fn copy_from(&mut self, l: &Linear) -> Result<()> {
         copy_into(&l.w, &mut self.w)?;
+        if let Some(p) = &mut self.packed {
+            p.pack(&self.w);
+        }
         match &l.b {
             Some(b) => copy_into(b, &mut self.b),
             None => {
@@ -93,11 +107,16 @@ impl Dense {
         }
     }
 
-    /// out (m × n) += x (m × kk) · w[row0 .. row0 + kk].
+    /// out (m × n) += x (m × kk) · w[row0 .. row0 + kk]; allocates nothing on AVX2 machines.
     pub(super) fn gemm_rows(&self, x: &[f32], m: usize, row0: usize, kk: usize, out: &mut [f32]) {
         let n = self.n;
-        let w = &self.w[row0 * n..(row0 + kk) * n];
-        sgemm_par(m, n, kk, out, n, true, Mat::rm(x, kk), Mat::rm(w, n));
+        match &self.packed {
+            Some(p) => sgemm_prepacked(m, out, n, x, kk, p, row0, kk),
+            None => {
+                let w = &self.w[row0 * n..(row0 + kk) * n];
+                sgemm_par(m, n, kk, out, n, true, Mat::rm(x, kk), Mat::rm(w, n));
+            }
+        }
     }
 
     /// out (m × n) = b + x (m × k) · w.
@@ -227,6 +246,43 @@ pub struct ImagNet {
     pub img_dist: Dense,
 }
 
+/// The scratch of one prior step over m rows ([`ImagNet::prior_step`]).
+#[derive(Clone, Debug, Default)]
+pub struct PriorScratch {
+    rows: usize,
+    x: Vec<f32>,
+    parts: Vec<f32>,
+    normed: Vec<f32>,
+    y: Vec<f32>,
+    logits: Vec<f32>,
+    u: Vec<f32>,
+}
+
+impl PriorScratch {
+    /// Sized for m rows of `net`.
+    pub fn new(net: &ImagNet, m: usize) -> Self {
+        let mut s = PriorScratch::default();
+        s.ensure(net, m);
+        s
+    }
+
+    /// Grows the buffers to m rows (allocates only when m exceeds every earlier size).
+    pub fn ensure(&mut self, net: &ImagNet, m: usize) {
+        if m <= self.rows {
+            return;
+        }
+        let t = &net.trans;
+        let stoch = t.groups * t.classes;
+        self.x.resize(m * t.hidden, 0.0);
+        self.parts.resize(m * 3 * t.deter, 0.0);
+        self.normed.resize(m * 3 * t.deter, 0.0);
+        self.y.resize(m * net.img_out.n, 0.0);
+        self.logits.resize(m * stoch, 0.0);
+        self.u.resize(m * stoch, 0.0);
+        self.rows = m;
+    }
+}
+
 impl ImagNet {
     pub fn new(
         img_in: &Linear,
@@ -241,6 +297,54 @@ impl ImagNet {
             img_out: Dense::from_linear(img_out)?,
             img_dist: Dense::from_linear(img_dist)?,
         })
+    }
+
+    /// Copies the weights of layers of the same shapes (no allocation).
+    pub fn copy_from(
+        &mut self,
+        img_in: &Linear,
+        cell: &LnGru,
+        img_out: &Linear,
+        img_dist: &Linear,
+    ) -> Result<()> {
+        self.trans.copy_from(img_in, cell)?;
+        self.img_out.copy_from(img_out)?;
+        self.img_dist.copy_from(img_dist)
+    }
+
+    /// One prior step of m rows: from the stoch indices `idx` (m × groups), actions `acts`
+    /// (m × action) and `prev` (m × deter) to `next` (m × deter) and its one-hot sample
+    /// `next_idx` (m × groups), drawing m·groups·classes uniforms from `rng` row by row (the
+    /// candle `img_step`'s draws). `s` is sized for at least m rows.
+    #[allow(clippy::too_many_arguments)]
+    pub fn prior_step(
+        &self,
+        idx: &[u32],
+        acts: &[f32],
+        prev: &[f32],
+        m: usize,
+        s: &mut PriorScratch,
+        rng: &mut Rng,
+        next: &mut [f32],
+        next_idx: &mut [u32],
+    ) {
+        let t = &self.trans;
+        let stoch = t.groups * t.classes;
+        let (x, parts, normed) = (
+            &mut s.x[..m * t.hidden],
+            &mut s.parts[..m * 3 * t.deter],
+            &mut s.normed[..m * 3 * t.deter],
+        );
+        t.step(Some(idx), acts, prev, m, x, parts, normed, next);
+        let y = &mut s.y[..m * self.img_out.n];
+        self.img_out.affine(next, m, y);
+        elu_inplace(y);
+        let (logits, u) = (&mut s.logits[..m * stoch], &mut s.u[..m * stoch]);
+        self.img_dist.affine(y, m, logits);
+        for v in u.iter_mut() {
+            *v = rng.uniform();
+        }
+        sample_idx(logits, u, t.classes, next_idx);
     }
 }
 
@@ -328,7 +432,7 @@ impl MlpNet {
     /// out (m) for features [one-hot(idx), deter] through an output layer of width 1; h1, h2
     /// scratch (m × units).
     #[allow(clippy::too_many_arguments)]
-    fn run(
+    pub(super) fn run(
         &self,
         idx: &[u32],
         deter: &[f32],
@@ -387,12 +491,7 @@ pub struct Planner {
     acts: Vec<f32>,
     idx: Vec<u32>,
     deters: Vec<f32>,
-    x: Vec<f32>,
-    parts: Vec<f32>,
-    normed: Vec<f32>,
-    y: Vec<f32>,
-    logits: Vec<f32>,
-    u: Vec<f32>,
+    prior: PriorScratch,
     h1: Vec<f32>,
     h2: Vec<f32>,
     r: Vec<f32>,
@@ -406,17 +505,11 @@ impl Planner {
         let (n, h) = (cfg.candidates, cfg.horizon);
         let units = reward.units().max(critic.units());
         let t = &net.trans;
-        let stoch = t.groups * t.classes;
         Planner {
             acts: vec![0.0; h * n * t.action],
             idx: vec![0; (h + 1) * n * t.groups],
             deters: vec![0.0; (h + 1) * n * t.deter],
-            x: vec![0.0; n * t.hidden],
-            parts: vec![0.0; n * 3 * t.deter],
-            normed: vec![0.0; n * 3 * t.deter],
-            y: vec![0.0; n * net.img_out.n],
-            logits: vec![0.0; n * stoch],
-            u: vec![0.0; n * stoch],
+            prior: PriorScratch::new(&net, n),
             h1: vec![0.0; h * n * units],
             h2: vec![0.0; h * n * units],
             r: vec![0.0; h * n],
@@ -520,34 +613,20 @@ impl Planner {
 
     /// Prior step t for all candidates: state slot t → slot t + 1.
     fn step(&mut self, t: usize, rng: &mut Rng) {
-        let net = &self.net;
-        let (n, a) = (self.cfg.candidates, net.trans.action);
-        let (d, g, cl) = (net.trans.deter, net.trans.groups, net.trans.classes);
+        let trans = &self.net.trans;
+        let (n, a) = (self.cfg.candidates, trans.action);
+        let (d, g) = (trans.deter, trans.groups);
         let (prev, next) = self.deters.split_at_mut((t + 1) * n * d);
-        let prev = &prev[t * n * d..];
-        let next = &mut next[..n * d];
-        net.trans.step(
-            Some(&self.idx[t * n * g..(t + 1) * n * g]),
+        let (idx, next_idx) = self.idx.split_at_mut((t + 1) * n * g);
+        self.net.prior_step(
+            &idx[t * n * g..],
             &self.acts[t * n * a..(t + 1) * n * a],
-            prev,
+            &prev[t * n * d..],
             n,
-            &mut self.x,
-            &mut self.parts,
-            &mut self.normed,
-            next,
-        );
-        // Prior logits and the one-hot sample (as indices).
-        net.img_out.affine(next, n, &mut self.y);
-        elu_inplace(&mut self.y);
-        net.img_dist.affine(&self.y, n, &mut self.logits);
-        for v in self.u.iter_mut() {
-            *v = rng.uniform();
-        }
-        sample_idx(
-            &self.logits,
-            &self.u,
-            cl,
-            &mut self.idx[(t + 1) * n * g..(t + 2) * n * g],
+            &mut self.prior,
+            rng,
+            &mut next[..n * d],
+            &mut next_idx[..n * g],
         );
     }
 }
