@@ -22,17 +22,29 @@ fn reverie(args: &[&str]) -> (bool, String, String) {
 fn help_lists_the_subcommands() {
     let (ok, out, _) = reverie(&["--help"]);
     assert!(ok);
-    // Each subcommand is a line of its own in the Commands list ("envs" in the about line
-    // must not stand in for "env").
-    for sub in [
-        "plugins", "env", "train", "pretrain", "finetune", "plot", "agent",
-    ] {
+    // The names in the Commands list only (the first word of each line between `Commands:` and
+    // the blank line after it), so that no word of the about line or of a description can stand
+    // in for a missing subcommand.
+    let listed: Vec<&str> = out
+        .lines()
+        .skip_while(|l| l.trim() != "Commands:")
+        .skip(1)
+        .take_while(|l| !l.trim().is_empty())
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    let expected = [
+        "plugins", "env", "train", "pretrain", "finetune", "plot", "agent", "bundle", "help",
+    ];
+    for sub in expected {
         assert!(
-            out.lines()
-                .any(|l| l.split_whitespace().next() == Some(sub)),
-            "`{sub}` missing from --help:\n{out}"
+            listed.contains(&sub),
+            "`{sub}` missing from the Commands list of --help:\n{out}"
         );
     }
+    assert_eq!(
+        listed, expected,
+        "the Commands list of --help changed: update this test with it"
+    );
 }
 
 #[test]

@@ -12,38 +12,13 @@
 //!
 //! (default 8 s per target; CI runs the default).
 
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
-use std::time::{Duration, Instant};
 
 use reverie::plugin::Manifest;
 use reverie::replay::{Episode, Replay, ReplaySpec};
 use reverie::train::Config;
 use reverie::{Agent, AgentOptions};
-use reverie_tests::{build_dir, train_tiny};
-
-/// xorshift64*: the fuzzer's own stream, so a case is reproduced from its seed.
-struct Stream(u64);
-
-impl Stream {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
-}
-
-fn budget() -> Duration {
-    let s = std::env::var("REVERIE_FUZZ_SECONDS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(8.0);
-    Duration::from_secs_f64(s)
-}
+use reverie_tests::{build_dir, fuzz, train_tiny, Stream};
 
 /// One to four byte-level mutations of `input`; `focus` bytes at the start (a header) take
 /// half of them.
@@ -51,7 +26,7 @@ fn mutate(input: &[u8], focus: usize, r: &mut Stream) -> Vec<u8> {
     let mut b = input.to_vec();
     for _ in 0..1 + r.below(4) {
         if b.is_empty() {
-            b.push(r.next() as u8);
+            b.push(r.word() as u8);
             continue;
         }
         let at = if focus > 0 && r.below(2) == 0 {
@@ -79,35 +54,6 @@ fn mutate(input: &[u8], focus: usize, r: &mut Stream) -> Vec<u8> {
 }
 
 /// Runs `case(seed)` for the time budget; a panic fails the test naming the target and seed.
-fn fuzz(target: &str, mut case: impl FnMut(u64) -> bool) {
-    let (start, limit) = (Instant::now(), budget());
-    let (mut runs, mut accepted) = (0u64, 0u64);
-    // Panics are caught and reported below; the default hook would print each.
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
-    let mut found = None;
-    while start.elapsed() < limit {
-        let seed = 0x9e37_79b9_7f4a_7c15 ^ (runs + 1).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        match catch_unwind(AssertUnwindSafe(|| case(seed))) {
-            Ok(ok) => accepted += ok as u64,
-            Err(p) => {
-                found = Some((seed, reverie_sdk::author::panic_message(&*p)));
-                break;
-            }
-        }
-        runs += 1;
-    }
-    std::panic::set_hook(hook);
-    if let Some((seed, why)) = found {
-        panic!("{target}: case seed {seed:#x} (run {runs}) panicked: {why}");
-    }
-    println!(
-        "fuzz {target}: {runs} inputs in {:.1} s, {accepted} accepted, 0 panics",
-        start.elapsed().as_secs_f64()
-    );
-    assert!(runs > 0, "{target}: no input ran");
-}
-
 #[test]
 fn checkpoints_configs_manifests_and_replay_files_never_panic() {
     let dir = tempfile::tempdir().unwrap();

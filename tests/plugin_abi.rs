@@ -253,6 +253,16 @@ fn malformed_descriptors_and_wrong_kinds_are_refused() {
         msg.contains("capability flag for `reward` is set but the function is NULL"),
         "{msg}"
     );
+    let lib = compile_c(
+        "tests/c/bad_descriptor.c",
+        &dir.path().join("libshort.so"),
+        &["DEFECT=3"],
+    );
+    let msg = Library::load(&lib).unwrap_err().to_string();
+    assert!(
+        msg.contains("vtable struct_size 8 is smaller than ABI 1's"),
+        "{msg}"
+    );
 
     // A well-formed plugin asked for as the wrong kind.
     let registry = Registry::discover_default().unwrap();

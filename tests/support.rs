@@ -1,8 +1,10 @@
 //! Helpers shared by the integration tests: paths, and compiling C plugins with the system
 //! compiler (`$CC`, default `cc`) against `sdk/include/reverie.h` only.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::time::{Duration, Instant};
 
 use reverie::model::ObsSpace;
 use reverie::plugin::{Env, Registry};
@@ -156,4 +158,61 @@ pub fn rust_returns(run: &Path, env_config: &str, episodes: usize) -> Vec<f64> {
             }
         })
         .collect()
+}
+
+// The fuzz targets' shared machinery (tests/fuzz.rs, tests/abi_fuzz.rs).
+
+/// xorshift64*: the fuzzer's own stream, so a case is reproduced from its seed.
+pub struct Stream(pub u64);
+
+impl Stream {
+    pub fn word(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.word() % n.max(1) as u64) as usize
+    }
+}
+
+fn budget() -> Duration {
+    let s = std::env::var("REVERIE_FUZZ_SECONDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(8.0);
+    Duration::from_secs_f64(s)
+}
+
+/// Runs `case(seed)` on fresh seeds for the fuzz budget (`REVERIE_FUZZ_SECONDS`, default 8 s);
+/// `case` returns whether its input was accepted. A panic stops the target and fails it,
+/// naming the seed.
+pub fn fuzz(target: &str, mut case: impl FnMut(u64) -> bool) {
+    let (start, limit) = (Instant::now(), budget());
+    let (mut runs, mut accepted) = (0u64, 0u64);
+    // Panics are caught and reported below; the default hook would print each.
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let mut found = None;
+    while start.elapsed() < limit {
+        let seed = 0x9e37_79b9_7f4a_7c15 ^ (runs + 1).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        match catch_unwind(AssertUnwindSafe(|| case(seed))) {
+            Ok(ok) => accepted += ok as u64,
+            Err(p) => {
+                found = Some((seed, reverie_sdk::author::panic_message(&*p)));
+                break;
+            }
+        }
+        runs += 1;
+    }
+    std::panic::set_hook(hook);
+    if let Some((seed, why)) = found {
+        panic!("{target}: case seed {seed:#x} (run {runs}) panicked: {why}");
+    }
+    println!(
+        "fuzz {target}: {runs} inputs in {:.1} s, {accepted} accepted, 0 panics",
+        start.elapsed().as_secs_f64()
+    );
+    assert!(runs > 0, "{target}: no input ran");
 }

@@ -1,6 +1,9 @@
 //! Checkpoints: safetensors files with string metadata, written atomically (temp file, fsync,
-//! rename), and validated on load (the parameter store checks every name, shape and dtype it
-//! expects and says which one is wrong).
+//! rename), and validated on load: a format version no newer than this build's, no NaN or
+//! infinity, and every parameter the store expects present with its shape and dtype (the error
+//! names the one that is wrong). The agent file is loaded with no name prefix, so tensors the
+//! store does not expect are ignored, not refused (`ParamStore::load_from` refuses unexpected
+//! names only under a prefix).
 //!
 //! A run folder keeps `ckpt/<frames>/` (the two newest) and `ckpt/LATEST`, naming the newest.
 //! Each checkpoint is two files:

@@ -215,6 +215,73 @@ fn sigkill_and_resume_matches_an_uninterrupted_run() {
     );
 }
 
+/// 1400 frames, a checkpoint every 800: the first at 800, after three episodes and 200 frames
+/// of updates stored without one.
+const SOAK: &[&str] = &[
+    "train",
+    "--frames",
+    "1400",
+    "--set",
+    "train.checkpoint_every_frames=800",
+    "--set",
+    "train.eval_every_frames=600",
+];
+
+/// The soak test's short form (`scripts/soak.sh` runs the long one): a SIGKILL before the first
+/// checkpoint (three episodes stored, records written), after which the run starts again in the
+/// same folder, then SIGKILLs at seeded random moments (while a checkpoint is written, during
+/// updates), each followed by a resume; the run still ends bit-identical to an uninterrupted one.
+#[test]
+fn sigkills_at_random_moments_resume_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    let t0 = Instant::now();
+    run_to_end(&a, SOAK, &[]);
+    let whole = t0.elapsed();
+    kill_when(&b, SOAK, |d| d.join("replay/ep_00000002.bin").exists());
+    assert!(
+        !b.join("ckpt/LATEST").exists(),
+        "killed after the first checkpoint: the restart from nothing was not tested"
+    );
+    let mut rng = 0x50a4_u64;
+    let mut kills = 1;
+    let ended = loop {
+        let extra: &[&str] = if b.join("ckpt/LATEST").exists() {
+            &["--resume"]
+        } else {
+            &[]
+        };
+        if kills == 5 {
+            run_to_end(&b, SOAK, extra);
+            break true;
+        }
+        // A delay uniform in [0.1, 0.35] of the uninterrupted run's wall time.
+        rng = rng
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let u = (rng >> 11) as f64 / (1u64 << 53) as f64;
+        let delay = whole.mul_f64(0.1 + 0.25 * u);
+        let mut child = command(&b, SOAK, extra).spawn().unwrap();
+        let started = Instant::now();
+        while started.elapsed() < delay && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if let Some(st) = child.try_wait().unwrap() {
+            assert!(st.success(), "the attempt after {kills} kills failed: {st}");
+            break false;
+        }
+        child.kill().unwrap(); // SIGKILL on Unix
+        child.wait().unwrap();
+        kills += 1;
+    };
+    assert!(
+        kills >= 3,
+        "only {kills} kills landed before the run ended ({ended})"
+    );
+    assert_eq!(latest_frames(&b), 1400);
+    assert_same_run(&a, &b);
+}
+
 #[test]
 fn resume_after_an_eviction_between_checkpoints_matches() {
     let tmp = tempfile::tempdir().unwrap();

@@ -14,10 +14,19 @@ static rv_status train(rv_instance_t *i, const rv_tensor_list_t *in, rv_metrics_
   return RV_OK;
 }
 
-static const rv_explorer_vtable_t VTABLE = {
+__attribute__((unused)) static const rv_explorer_vtable_t VTABLE = {
     .struct_size = sizeof(rv_explorer_vtable_t), .create = create, .destroy = destroy,
     .last_error = last_error, .train = train,
 };
+
+/* DEFECT 3: a vtable of its struct_size alone (8 bytes claimed, 4 there): the host must read
+   the size and stop, never view the rest. */
+#if DEFECT == 3
+static const uint32_t SHORT_VTABLE = 8;
+#define VTABLE_PTR &SHORT_VTABLE
+#else
+#define VTABLE_PTR &VTABLE
+#endif
 
 #if DEFECT == 1 /* an unknown kind */
 #define KIND 7
@@ -33,7 +42,7 @@ static const rv_explorer_vtable_t VTABLE = {
 static const rv_descriptor_t DESCRIPTORS[] = {{
     .struct_size = sizeof(rv_descriptor_t), .kind = KIND, .flags = FLAGS,
     .id = "org.reverie.test.bad", .version = "0.1.0", .name = "bad", .description = "defective",
-    .vtable = &VTABLE,
+    .vtable = VTABLE_PTR,
 }};
 
 static const rv_plugin_entry_t ENTRY = {

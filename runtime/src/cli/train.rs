@@ -295,6 +295,12 @@ fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) 
             "{} already holds a run; pass --resume to continue it or choose another --run",
             dir.display()
         );
+    } else if dir.join("replay").is_dir() {
+        eprintln!(
+            "warning: {} holds the files of a run stopped before its first checkpoint; starting \
+             it again from nothing",
+            dir.display()
+        );
     }
     if let Some(f) = a.frames {
         cfg.train.num_train_frames = f;
@@ -641,6 +647,81 @@ mod tests {
         assert_eq!(c.env.obs, crate::train::config::ObsKind::Pixels);
         assert!(apply_overrides(cfg.clone(), &["train.batchsize=3".into()]).is_err());
         assert!(apply_overrides(cfg, &["train.batch_size".into()]).is_err());
+    }
+
+    /// `--set` fuzzed (issue 14 item 5): keys drawn from the preset's own (and broken ones),
+    /// values from the extremes (sizes 0, −1, 2⁶³−1, NaN, strings, arrays, tables, broken TOML);
+    /// `apply_overrides`, `validate` and `domain` must return, never panic.
+    #[test]
+    fn set_overrides_with_extreme_values_never_panic() {
+        fn leaves(v: &toml::Value, path: String, out: &mut Vec<String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, x) in t {
+                        let p = if path.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{path}.{k}")
+                        };
+                        leaves(x, p, out);
+                    }
+                }
+                _ => out.push(path),
+            }
+        }
+        let values = [
+            "0",
+            "-1",
+            "9223372036854775807",
+            "1e300",
+            "nan",
+            "inf",
+            "-0.0",
+            "\"\"",
+            "\"x\"",
+            "[]",
+            "[1, 2]",
+            "{ a = 1 }",
+            "true",
+            "[",
+            "\"\\u0000\"",
+            "65537",
+            "4.5",
+        ];
+        let mut rng = reverie_nn::Rng::new(14);
+        for preset in ["tiny", "tiny-pixels", "cpu"] {
+            let cfg = Config::preset(preset).unwrap();
+            let mut keys = Vec::new();
+            leaves(
+                &toml::Value::try_from(&cfg).unwrap(),
+                String::new(),
+                &mut keys,
+            );
+            keys.extend([
+                "agent".into(),
+                "agent.model.rssm".into(),
+                "x.y.z".into(),
+                "".into(),
+            ]);
+            let pick =
+                |rng: &mut reverie_nn::Rng, n: usize| (rng.uniform() * n as f32) as usize % n;
+            for _ in 0..1500 {
+                let sets: Vec<String> = (0..1 + pick(&mut rng, 3))
+                    .map(|_| {
+                        let k = &keys[pick(&mut rng, keys.len())];
+                        format!("{k}={}", values[pick(&mut rng, values.len())])
+                    })
+                    .collect();
+                let r = std::panic::catch_unwind(|| {
+                    if let Ok(c) = apply_overrides(cfg.clone(), &sets) {
+                        if c.validate().is_ok() {
+                            let _ = c.domain();
+                        }
+                    }
+                });
+                assert!(r.is_ok(), "{preset}: --set {sets:?} panicked");
+            }
+        }
     }
 
     #[test]

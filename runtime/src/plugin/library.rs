@@ -77,20 +77,32 @@ fn is_reverse_dns(id: &str) -> bool {
         })
 }
 
-/// Checks that required functions are present, that the vtable is at least as large as ABI 1's,
-/// and that every capability flag matches a present optional function.
-fn check_vtable(
-    size: u32,
-    min: usize,
-    required: &[(&str, bool)],
-    caps: &[(u64, &str, bool)],
-    flags: u64,
-) -> Result<(), String> {
+/// The vtable at `p` as a `T`, once its leading `struct_size` (read alone, through a `u32`, so a
+/// short vtable is never viewed as a whole `T`) covers ABI 1's `T`.
+///
+/// # Safety
+/// `p` must point to a plugin vtable (every one starts with its `u32` struct_size) valid for
+/// the process, of `struct_size` bytes.
+unsafe fn sized_vtable<T>(p: *const core::ffi::c_void) -> Result<&'static T, String> {
+    // SAFETY: a vtable starts with its u32 struct_size (the caller).
+    let size = unsafe { *(p as *const u32) };
+    let min = core::mem::size_of::<T>();
     if (size as usize) < min {
         return Err(format!(
             "vtable struct_size {size} is smaller than ABI {RV_ABI_VERSION}'s {min}"
         ));
     }
+    // SAFETY: the vtable holds at least size_of::<T>() bytes, valid for the process (the caller).
+    Ok(unsafe { &*(p as *const T) })
+}
+
+/// Checks that required functions are present and that every capability flag matches a present
+/// optional function.
+fn check_vtable(
+    required: &[(&str, bool)],
+    caps: &[(u64, &str, bool)],
+    flags: u64,
+) -> Result<(), String> {
     if let Some((name, _)) = required.iter().find(|(_, present)| !present) {
         return Err(format!("required function `{name}` is NULL"));
     }
@@ -167,11 +179,10 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
     let f = d.flags;
     let vtable = match kind {
         Kind::Explorer => {
-            // SAFETY: an explorer's vtable (the caller); check_vtable then checks its size.
-            let v = unsafe { &*(d.vtable as *const RvExplorerVtable) };
+            // SAFETY: the vtable of its kind, valid for the process (the caller).
+            let v =
+                unsafe { sized_vtable::<RvExplorerVtable>(d.vtable) }.map_err(|r| bad(idr, r))?;
             check_vtable(
-                v.struct_size,
-                core::mem::size_of::<RvExplorerVtable>(),
                 &[
                     ("create", v.create.is_some()),
                     ("destroy", v.destroy.is_some()),
@@ -203,11 +214,10 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             VtablePtr::Explorer(v)
         }
         Kind::Planner => {
-            // SAFETY: as for explorers.
-            let v = unsafe { &*(d.vtable as *const RvPlannerVtable) };
+            // SAFETY: the vtable of its kind, valid for the process (the caller).
+            let v =
+                unsafe { sized_vtable::<RvPlannerVtable>(d.vtable) }.map_err(|r| bad(idr, r))?;
             check_vtable(
-                v.struct_size,
-                core::mem::size_of::<RvPlannerVtable>(),
                 &[
                     ("create", v.create.is_some()),
                     ("destroy", v.destroy.is_some()),
@@ -225,11 +235,9 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
             VtablePtr::Planner(v)
         }
         Kind::Env => {
-            // SAFETY: as for explorers.
-            let v = unsafe { &*(d.vtable as *const RvEnvVtable) };
+            // SAFETY: the vtable of its kind, valid for the process (the caller).
+            let v = unsafe { sized_vtable::<RvEnvVtable>(d.vtable) }.map_err(|r| bad(idr, r))?;
             check_vtable(
-                v.struct_size,
-                core::mem::size_of::<RvEnvVtable>(),
                 &[
                     ("create", v.create.is_some()),
                     ("destroy", v.destroy.is_some()),

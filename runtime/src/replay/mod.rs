@@ -110,7 +110,6 @@ pub struct RawBatch {
     pub state: Vec<f32>,
     pub action: Vec<f32>,
     pub reward: Vec<f32>,
-    pub discount: Vec<f32>,
     pub is_first: Vec<f32>,
     /// (B, T, context_dim), empty without a context.
     pub context: Vec<f32>,
@@ -434,7 +433,6 @@ impl Replay {
             state: Vec::with_capacity(batch * length * s.state_dim),
             action: Vec::with_capacity(batch * length * s.action_dim),
             reward: Vec::with_capacity(batch * length),
-            discount: Vec::with_capacity(batch * length),
             is_first: Vec::with_capacity(batch * length),
             context: Vec::with_capacity(batch * length * s.context_dim),
         };
@@ -442,7 +440,7 @@ impl Replay {
             let e = eps[rng.below(eps.len() as u64) as usize];
             let start = rng.below((e.entries - length + 1) as u64) as usize;
             let f = File::open(&e.path).with_context(|| format!("opening {}", e.path.display()))?;
-            let [px, st, ac, rw, dc, cx, _] = offsets(&s, e.entries, e.header);
+            let [px, st, ac, rw, _, cx, _] = offsets(&s, e.entries, e.header);
             if s.pixel_len() > 0 {
                 let mut buf = vec![0u8; length * s.pixel_len()];
                 f.read_exact_at(&mut buf, (px + start * s.pixel_len()) as u64)?;
@@ -461,7 +459,6 @@ impl Replay {
                 &mut out.action,
             )?;
             read_f32s(&f, rw + 4 * start, length, &mut out.reward)?;
-            read_f32s(&f, dc + 4 * start, length, &mut out.discount)?;
             read_f32s(
                 &f,
                 cx + 4 * start * s.context_dim,

@@ -48,6 +48,11 @@ impl Metrics {
             .collect()
     }
 
+    /// Empties the files (a new run in a folder whose earlier run wrote no checkpoint).
+    pub fn clear(&self) -> Result<()> {
+        self.truncate(&[0; FILES.len()])
+    }
+
     /// Truncates the files to `sizes` (resume).
     pub fn truncate(&self, sizes: &[u64]) -> Result<()> {
         for (f, &n) in FILES.iter().zip(sizes) {

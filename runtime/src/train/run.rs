@@ -218,7 +218,8 @@ const REPLAY: &str = "replay";
 const SNAPSHOTS: &str = "snapshots";
 
 impl Trainer {
-    /// A new run in `opts.dir` (which must not hold a run yet), or a resumed one.
+    /// A new run in `opts.dir` (which must not hold a checkpoint; the files of a run stopped
+    /// before its first are removed), or one [`resume`](Self::resume) then restores.
     pub fn new(cfg: Config, registry: Registry, opts: &RunOptions) -> Result<Self> {
         cfg.validate()?;
         let dir = opts.dir.clone();
@@ -321,13 +322,19 @@ impl Trainer {
             action_dim,
             context_dim: cfg.agent.behavior.context_dim,
         };
-        let replay = Replay::open(
-            &dir.join(REPLAY),
-            rspec,
-            cfg.replay.capacity,
-            cfg.replay.minlen,
-        )?;
+        // Without a checkpoint, the episodes and records in `dir` are those of a run stopped
+        // before its first checkpoint (nothing can resume them): a new run starts without them.
+        let fresh = !Self::has_checkpoint(&dir);
+        let (cap, minlen) = (cfg.replay.capacity, cfg.replay.minlen);
+        let replay = if fresh {
+            Replay::open_at(&dir.join(REPLAY), rspec, cap, minlen, Some(0), 0)?
+        } else {
+            Replay::open(&dir.join(REPLAY), rspec, cap, minlen)?
+        };
         let metrics = Metrics::new(&dir)?;
+        if fresh {
+            metrics.clear()?;
+        }
         let st = TrainState {
             step: 0,
             episodes: 0,
@@ -549,7 +556,7 @@ impl Trainer {
                         let mut a = vec![0.0; self.action_dim];
                         let step = (&o, first);
                         plan_step(
-                            &self.agent,
+                            &mut self.agent,
                             p,
                             value,
                             step,
@@ -656,16 +663,12 @@ impl Trainer {
         Ok(extra)
     }
 
-    /// A fresh acting state, on the candle path when a planner acts (it plans from the posterior)
-    /// and with the planner's warm start dropped.
+    /// A fresh acting state, with the planner's warm start dropped.
     fn initial_act_state(&mut self) -> Result<ActState> {
-        match &mut self.planner {
-            Some(p) => {
-                p.reset()?;
-                Ok(self.agent.initial_act_state_candle()?)
-            }
-            None => Ok(self.agent.initial_act_state()?),
+        if let Some(p) = &mut self.planner {
+            p.reset()?;
         }
+        Ok(self.agent.initial_act_state()?)
     }
 
     /// A skill explorer's fresh context, which the actor is conditioned on from now (empty
@@ -833,7 +836,7 @@ impl Trainer {
                         (Some(p), Some(f)) => {
                             let mut a = vec![0.0; self.action_dim];
                             plan_step(
-                                &self.agent,
+                                &mut self.agent,
                                 p,
                                 f.planner_value,
                                 (&o, first),

@@ -87,7 +87,19 @@ pub(crate) unsafe fn tensor_ref<'a>(t: &'a RvTensor, what: &str) -> PluginResult
         // SAFETY (both arms): `data` is non-NULL (checked_shape) and holds n elements of the
         // dtype for 'a, as the caller promised.
         RV_DTYPE_F32 => {
-            TensorData::F32(unsafe { core::slice::from_raw_parts(t.data as *const f32, n) })
+            let d = unsafe { core::slice::from_raw_parts(t.data as *const f32, n) };
+            // A NaN reaching a plugin's arithmetic (a k-NN's comparisons, say) breaks it in
+            // ways it cannot name; the host's tensors are finite, so one that is not is refused.
+            if let Some(i) = d.iter().position(|v| !v.is_finite()) {
+                return Err(PluginError::new(
+                    RV_ERR_NON_FINITE,
+                    format!(
+                        "tensor `{what}`: element {i} is {}; inputs must be finite",
+                        d[i]
+                    ),
+                ));
+            }
+            TensorData::F32(d)
         }
         RV_DTYPE_U8 => {
             TensorData::U8(unsafe { core::slice::from_raw_parts(t.data as *const u8, n) })
