@@ -200,10 +200,9 @@ fn input_dims(name: &str, d: &RvExplorerDims, k: i64, b: i64, t: i64) -> Vec<i64
     vec![b, t, last as i64]
 }
 
-/// A named tensor list for `inputs`: names dropped, repeated or unknown at times.
-fn list(inputs: &[String], d: &RvExplorerDims, k: i64, r: &mut Stream) -> Vec<Owned> {
-    let (b, t) = (1 + r.below(3) as i64, 1 + r.below(4) as i64);
-    let mut names: Vec<String> = inputs.to_vec();
+/// `names`, with one dropped, repeated or an unknown one added at times.
+fn mangle(names: &[String], r: &mut Stream) -> Vec<String> {
+    let mut names = names.to_vec();
     match r.below(6) {
         0 if !names.is_empty() => {
             names.remove(r.below(names.len()));
@@ -213,8 +212,31 @@ fn list(inputs: &[String], d: &RvExplorerDims, k: i64, r: &mut Stream) -> Vec<Ow
         _ => {}
     }
     names
+}
+
+/// A named tensor list for `inputs`: names dropped, repeated or unknown at times.
+fn list(inputs: &[String], d: &RvExplorerDims, k: i64, r: &mut Stream) -> Vec<Owned> {
+    let (b, t) = (1 + r.below(3) as i64, 1 + r.below(4) as i64);
+    mangle(inputs, r)
         .iter()
         .map(|n| tensor(n, &input_dims(n, d, k, b, t), r))
+        .collect()
+}
+
+/// `regress_context`'s inputs (docs/plugins.md) for a few steps, mangled as [`list`]'s.
+fn regress_list(d: &RvExplorerDims, k: i64, r: &mut Stream) -> Vec<Owned> {
+    let n = 1 + r.below(6) as i64;
+    let names = ["feat", "reward", "log_lik"].map(String::from);
+    mangle(&names, r)
+        .iter()
+        .map(|name| {
+            let dims = match name.as_str() {
+                "feat" => vec![n, d.feat_dim as i64],
+                "log_lik" => vec![n, k],
+                _ => vec![n],
+            };
+            tensor(name, &dims, r)
+        })
         .collect()
 }
 
@@ -362,12 +384,16 @@ fn explorer_case(p: &Raw, seed: u64) -> bool {
     };
     let mut ok = true;
     for _ in 0..1 + r.below(4) {
-        let items = list(&p.inputs, &dims, k, r);
+        let call = r.below(6);
+        let items = if call == 5 {
+            regress_list(&dims, k, r)
+        } else {
+            list(&p.inputs, &dims, k, r)
+        };
         let (b, t) = items
             .first()
             .map_or((1, 1), |o| (o.tensor.shape[0], o.tensor.shape[1]));
         // Every random choice of the call is made before the list borrows the stream.
-        let call = r.below(5);
         let cap = r.below(9) as u32;
         let mut room = vec![
             RvMetric {
@@ -386,7 +412,11 @@ fn explorer_case(p: &Raw, seed: u64) -> bool {
                 room.as_mut_ptr()
             },
         };
-        let out = tensor("reward", &[b.clamp(0, 4), t.clamp(0, 5)], r);
+        let out = if call == 5 {
+            tensor("context", &[k], r)
+        } else {
+            tensor("reward", &[b.clamp(0, 4), t.clamp(0, 5)], r)
+        };
         let score = if call < 4 {
             vt.reward.or(vt.relabel)
         } else {
@@ -395,6 +425,10 @@ fn explorer_case(p: &Raw, seed: u64) -> bool {
         let st = with_list(&items, r, |l| match (call, score) {
             // SAFETY: every pointer is valid for what its struct says, or NULL.
             (0 | 1, _) => unsafe { (vt.train.unwrap())(inst, l, &mut m) },
+            // SAFETY: as above.
+            (5, _) => vt
+                .regress_context
+                .map_or(RV_OK, |f| unsafe { f(inst, l, &out.tensor) }),
             // SAFETY: as above.
             (_, Some(f)) => unsafe { f(inst, l, &out.tensor) },
             (_, None) => RV_OK,

@@ -35,11 +35,17 @@ fn reverie(args: &[&str]) -> (bool, String) {
 /// An LBS pre-training run of 800 frames on the point mass (updates from 400) with a snapshot
 /// at 600.
 fn snapshot(root: &Path) -> PathBuf {
-    let run = root.join("pre");
+    explorer_snapshot(root, "lbs", "layers = 2\\nunits = 32")
+}
+
+/// [`snapshot`] with another explorer and its config (TOML, newlines escaped).
+fn explorer_snapshot(root: &Path, explorer: &str, config: &str) -> PathBuf {
+    let run = root.join(format!("pre-{explorer}"));
+    let config = format!("explore.config=\"{config}\"");
     let mut args = vec![
         "pretrain",
         "--explorer",
-        "lbs",
+        explorer,
         "--preset",
         "tiny",
         "--env",
@@ -51,7 +57,7 @@ fn snapshot(root: &Path) -> PathBuf {
         "--set",
         "explore.snapshots=[600]",
         "--set",
-        "explore.config=\"layers = 2\\nunits = 32\"",
+        &config,
     ];
     args.extend(small());
     let (ok, err) = reverie(&args);
@@ -169,6 +175,122 @@ fn finetuning_copies_the_snapshot_and_trains_on_the_task() {
     // From scratch (the paper's Dreamer@100k protocol) runs too.
     let (ok, err) = finetune(None, &root.path().join("scratch"), &[]);
     assert!(ok, "{err}");
+}
+
+/// The `TrainState` of a run's latest checkpoint (JSON).
+fn train_state(run: &Path) -> serde_json::Value {
+    let latest = std::fs::read_to_string(run.join("ckpt/LATEST")).unwrap();
+    let state = run
+        .join("ckpt")
+        .join(latest.trim())
+        .join("state.safetensors");
+    let md = reverie::checkpoint::read_metadata(&state).unwrap();
+    serde_json::from_str(&md["state"]).unwrap()
+}
+
+#[test]
+fn skill_agents_choose_their_task_skill_then_learn_and_plan_with_it() {
+    let root = tempfile::tempdir().unwrap();
+    let env = Registry::discover(vec![build_dir()])
+        .unwrap()
+        .env("org.reverie.env.pointmass", "")
+        .unwrap();
+    let (state_dim, action_dim) = (
+        env.spec().state_dim as usize,
+        env.spec().action_dim as usize,
+    );
+    for (explorer, config, k) in [
+        ("diayn", "skill_dim = 4\\nhidden = 32", 4),
+        ("aps", "hidden = 32", 5),
+    ] {
+        let snap = explorer_snapshot(root.path(), explorer, config);
+        let run = root.path().join(format!("ft-{explorer}"));
+        let extra = [
+            "--planner",
+            "dyna_mpc",
+            "--set",
+            "finetune.planner_config=\"iterations = 2\\nsamples = 16\\nelites = 4\"",
+            "--set",
+            "finetune.mpc_from_frames=600",
+            "--set",
+            "finetune.skill_regress_states=64",
+        ];
+        let (ok, err) = finetune(Some(&snap), &run, &extra);
+        assert!(ok, "{explorer}: {err}");
+        // The chosen skill: DIAYN's one-hot, APS's unit direction.
+        let st = train_state(&run);
+        let skill: Vec<f32> = serde_json::from_value(st["skill"].clone()).unwrap();
+        assert_eq!(skill.len(), k, "{explorer}: {skill:?}");
+        if explorer == "diayn" {
+            assert_eq!(skill.iter().filter(|&&v| v == 1.0).count(), 1, "{skill:?}");
+            assert_eq!(
+                skill.iter().filter(|&&v| v == 0.0).count(),
+                k - 1,
+                "{skill:?}"
+            );
+        } else {
+            let norm = skill.iter().map(|v| v * v).sum::<f32>().sqrt();
+            assert!((norm - 1.0).abs() < 1e-5, "{skill:?}");
+        }
+        // Chosen at agent step 225 (frame 450: past the 400 collection frames, at a multiple of
+        // 50 / action repeat 2); the actor-critic trains only from then on.
+        let grads = read_series(
+            &run.join("metrics.jsonl"),
+            "train",
+            "frame",
+            "actor_grad_norm",
+        )
+        .unwrap();
+        assert!(grads.iter().any(|p| p.0 < 450.0), "{grads:?}");
+        for (frame, g) in &grads {
+            assert_eq!(
+                *frame < 450.0,
+                *g == 0.0,
+                "{explorer}: frame {frame}: {grads:?}"
+            );
+        }
+        // The replayed contexts: random skills, changing every 50 steps, until step 225; the
+        // chosen skill from then on.
+        let spec = reverie::replay::ReplaySpec {
+            pixels: (0, 0, 0),
+            state_dim,
+            action_dim,
+            context_dim: k,
+        };
+        let replay = reverie::replay::Replay::open(&run.join("replay"), spec, 10_000, 1).unwrap();
+        let mut step = 0;
+        let mut before = std::collections::BTreeSet::new();
+        for i in 0..replay.num_episodes() {
+            let ep = replay.read_episode(i).unwrap();
+            // Observation 0 of an episode holds the context it starts with; j > 0 the one its
+            // action was chosen with.
+            for (j, c) in ep.context.chunks_exact(k).enumerate().skip(1) {
+                let s = step + j - 1;
+                if s >= 225 {
+                    assert_eq!(c, &skill[..], "{explorer}: step {s}");
+                } else {
+                    before.insert(format!("{c:?}"));
+                }
+            }
+            step += ep.len() - 1;
+        }
+        assert!(before.len() > 1, "{explorer}: {before:?}");
+        // Resumed, the run keeps its skill and explorer (restored from its own checkpoint).
+        let (ok, err) = reverie(&[
+            "finetune",
+            "--from",
+            snap.to_str().unwrap(),
+            "--run",
+            run.to_str().unwrap(),
+            "--resume",
+            "--frames",
+            "1400",
+            "--quiet",
+        ]);
+        assert!(ok, "{explorer}: {err}");
+        let again: Vec<f32> = serde_json::from_value(train_state(&run)["skill"].clone()).unwrap();
+        assert_eq!(again, skill, "{explorer}");
+    }
 }
 
 #[test]

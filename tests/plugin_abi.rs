@@ -263,6 +263,26 @@ fn malformed_descriptors_and_wrong_kinds_are_refused() {
         msg.contains("vtable struct_size 8 is smaller than ABI 1's"),
         "{msg}"
     );
+    // A vtable of ABI 1 before `regress_context` was appended loads without it: the host reads
+    // no field past `struct_size` (the C file sets the field anyway), and a flag claiming it is
+    // refused.
+    let lib = compile_c(
+        "tests/c/bad_descriptor.c",
+        &dir.path().join("libold.so"),
+        &["DEFECT=4"],
+    );
+    let loaded = Library::load(&lib).unwrap();
+    assert_eq!(loaded.plugins[0].flags, 0);
+    let lib = compile_c(
+        "tests/c/bad_descriptor.c",
+        &dir.path().join("liboldflag.so"),
+        &["DEFECT=5"],
+    );
+    let msg = Library::load(&lib).unwrap_err().to_string();
+    assert!(
+        msg.contains("capability flag for `regress_context` is set but the function is NULL"),
+        "{msg}"
+    );
 
     // A well-formed plugin asked for as the wrong kind.
     let registry = Registry::discover_default().unwrap();

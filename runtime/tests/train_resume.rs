@@ -120,6 +120,11 @@ fn records(dir: &Path) -> Vec<Value> {
 /// Starts a run in `dir`, waits until `ready(dir)`, lets it go on 300 ms (into the next episode,
 /// updates running) and SIGKILLs it.
 fn kill_when(dir: &Path, run: &[&str], ready: impl Fn(&Path) -> bool) {
+    kill_after(dir, run, ready, Duration::from_millis(300));
+}
+
+/// [`kill_when`] with the delay between `ready` and the kill given.
+fn kill_after(dir: &Path, run: &[&str], ready: impl Fn(&Path) -> bool, delay: Duration) {
     let mut child = command(dir, run, &[]).spawn().unwrap();
     let t0 = Instant::now();
     while !ready(dir) {
@@ -132,7 +137,7 @@ fn kill_when(dir: &Path, run: &[&str], ready: impl Fn(&Path) -> bool) {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    std::thread::sleep(Duration::from_millis(300));
+    std::thread::sleep(delay);
     child.kill().unwrap(); // SIGKILL on Unix
     child.wait().unwrap();
 }
@@ -215,8 +220,8 @@ fn sigkill_and_resume_matches_an_uninterrupted_run() {
     );
 }
 
-/// 1400 frames, a checkpoint every 800: the first at 800, after three episodes and 200 frames
-/// of updates stored without one.
+/// 1400 frames, a checkpoint every 800: the first at 800, after four episodes of 200 frames
+/// (updates from frame 400) stored without one.
 const SOAK: &[&str] = &[
     "train",
     "--frames",
@@ -228,7 +233,7 @@ const SOAK: &[&str] = &[
 ];
 
 /// The soak test's short form (`scripts/soak.sh` runs the long one): a SIGKILL before the first
-/// checkpoint (three episodes stored, records written), after which the run starts again in the
+/// checkpoint (two episodes and their records stored), after which the run starts again in the
 /// same folder, then SIGKILLs at seeded random moments (while a checkpoint is written, during
 /// updates), each followed by a resume; the run still ends bit-identical to an uninterrupted one.
 #[test]
@@ -238,7 +243,9 @@ fn sigkills_at_random_moments_resume_exactly() {
     let t0 = Instant::now();
     run_to_end(&a, SOAK, &[]);
     let whole = t0.elapsed();
-    kill_when(&b, SOAK, |d| d.join("replay/ep_00000002.bin").exists());
+    // At once: episodes without updates take milliseconds, and the checkpoint is two away.
+    let second = |d: &Path| d.join("replay/ep_00000001.bin").exists();
+    kill_after(&b, SOAK, second, Duration::ZERO);
     assert!(
         !b.join("ckpt/LATEST").exists(),
         "killed after the first checkpoint: the restart from nothing was not tested"

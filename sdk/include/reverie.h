@@ -72,6 +72,10 @@
 // `context_dim` values, the value is ψ·context and the critic learns by squared error (APS).
 #define RV_CAP_SUCCESSOR_FEATURES (1 << 6)
 
+// Capability (with `RV_CAP_CONTEXT`): the explorer chooses the context that best solves a task
+// from replayed data, via `regress_context` (fine-tuning skill agents).
+#define RV_CAP_REGRESS_CONTEXT (1 << 7)
+
 // Planner mode: acting while collecting data (exploration noise allowed).
 #define RV_PLAN_EXPLORE 0
 
@@ -280,6 +284,13 @@ typedef struct rv_explorer_vtable_t {
   rv_status (*save)(const struct rv_instance_t *instance, const struct rv_writer_t *writer);
   // Restores state written by `save` from `len` host-owned bytes. [instance-serial]
   rv_status (*load)(struct rv_instance_t *instance, const uint8_t *data, size_t len);
+  // Chooses the context that best solves the task whose rewards `inputs` hold, writing it to
+  // `out_context` `[context_dim]` (fine-tuning a skill agent). `inputs` are `N` replayed steps:
+  // `feat` `[N, F]` (posterior features), `reward` `[N]` (the task's reward) and `log_lik`
+  // `[N, K]` (the log-likelihood of each step's replayed action under the policy conditioned
+  // on the unit context e_k, K = `context_dim`). Appended to ABI v1: the host reads it only
+  // when `struct_size` covers it. [instance-serial]
+  rv_status (*regress_context)(struct rv_instance_t *instance, const struct rv_tensor_list_t *inputs, const struct rv_tensor_t *out_context);
 } rv_explorer_vtable_t;
 
 // What a planner is created with.

@@ -71,6 +71,9 @@ pub const RV_CAP_RANDOM_ACTIONS: u64 = 1 << 5;
 /// Capability (with `RV_CAP_CONTEXT`): the host's critic predicts successor features ψ of
 /// `context_dim` values, the value is ψ·context and the critic learns by squared error (APS).
 pub const RV_CAP_SUCCESSOR_FEATURES: u64 = 1 << 6;
+/// Capability (with `RV_CAP_CONTEXT`): the explorer chooses the context that best solves a task
+/// from replayed data, via `regress_context` (fine-tuning skill agents).
+pub const RV_CAP_REGRESS_CONTEXT: u64 = 1 << 7;
 
 /// Planner mode: acting while collecting data (exploration noise allowed).
 pub const RV_PLAN_EXPLORE: u32 = 0;
@@ -343,6 +346,19 @@ pub struct RvExplorerVtable {
     pub load: Option<
         unsafe extern "C" fn(instance: *mut RvInstance, data: *const u8, len: usize) -> RvStatus,
     >,
+    /// Chooses the context that best solves the task whose rewards `inputs` hold, writing it to
+    /// `out_context` `[context_dim]` (fine-tuning a skill agent). `inputs` are `N` replayed steps:
+    /// `feat` `[N, F]` (posterior features), `reward` `[N]` (the task's reward) and `log_lik`
+    /// `[N, K]` (the log-likelihood of each step's replayed action under the policy conditioned
+    /// on the unit context e_k, K = `context_dim`). Appended to ABI v1: the host reads it only
+    /// when `struct_size` covers it. [instance-serial]
+    pub regress_context: Option<
+        unsafe extern "C" fn(
+            instance: *mut RvInstance,
+            inputs: *const RvTensorList,
+            out_context: *const RvTensor,
+        ) -> RvStatus,
+    >,
 }
 
 /// What a planner is created with.
@@ -571,9 +587,9 @@ mod layout {
     assert_layout!(RvExplorerDims, 48, struct_size @ 0, feat_dim @ 4, deter_dim @ 8, stoch_dim @ 12,
         embed_dim @ 16, action_dim @ 20, seed @ 24, obs_channels @ 32, obs_height @ 36,
         obs_width @ 40, obs_state_dim @ 44);
-    assert_layout!(RvExplorerVtable, 96, struct_size @ 0, create @ 8, destroy @ 16, last_error @ 24,
+    assert_layout!(RvExplorerVtable, 104, struct_size @ 0, create @ 8, destroy @ 16, last_error @ 24,
         train @ 32, relabel @ 40, reward @ 48, reward_vjp @ 56, context_dim @ 64, sample_context @ 72,
-        save @ 80, load @ 88);
+        save @ 80, load @ 88, regress_context @ 96);
     assert_layout!(RvPlannerSpec, 32, struct_size @ 0, action_dim @ 4, seed @ 8, action_low @ 16,
         action_high @ 24);
     assert_layout!(RvModel, 40, struct_size @ 0, action_dim @ 4, model_data @ 8, evaluate @ 16,

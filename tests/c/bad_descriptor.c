@@ -14,9 +14,24 @@ static rv_status train(rv_instance_t *i, const rv_tensor_list_t *in, rv_metrics_
   return RV_OK;
 }
 
+/* DEFECT 4 and 5: a vtable of ABI 1 before `regress_context` was appended. Its struct_size ends
+   before the field, which holds a function here all the same: the host must not read it, so the
+   plugin loads without the capability (4), and a flag claiming it is refused (5). */
+#if DEFECT == 4 || DEFECT == 5
+static rv_status regress(rv_instance_t *i, const rv_tensor_list_t *in, const rv_tensor_t *o) {
+  (void)i; (void)in; (void)o;
+  return RV_OK;
+}
+#define VTABLE_SIZE offsetof(rv_explorer_vtable_t, regress_context)
+#define REGRESS regress
+#else
+#define VTABLE_SIZE sizeof(rv_explorer_vtable_t)
+#define REGRESS NULL
+#endif
+
 __attribute__((unused)) static const rv_explorer_vtable_t VTABLE = {
-    .struct_size = sizeof(rv_explorer_vtable_t), .create = create, .destroy = destroy,
-    .last_error = last_error, .train = train,
+    .struct_size = VTABLE_SIZE, .create = create, .destroy = destroy,
+    .last_error = last_error, .train = train, .regress_context = REGRESS,
 };
 
 /* DEFECT 3: a vtable of its struct_size alone (8 bytes claimed, 4 there): the host must read
@@ -35,6 +50,8 @@ static const uint32_t SHORT_VTABLE = 8;
 #endif
 #if DEFECT == 2 /* claims a reward function it does not have */
 #define FLAGS RV_CAP_REWARD
+#elif DEFECT == 5
+#define FLAGS RV_CAP_REGRESS_CONTEXT
 #else
 #define FLAGS 0
 #endif

@@ -246,9 +246,13 @@ pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
     let t = &mut cfg.train;
     (t.num_train_frames, t.num_seed_frames, t.train_every_frames) = (100_000, 4000, 10);
     (t.eval_every_frames, t.num_eval_episodes) = (10_000, 10);
-    cfg.agent.model.reward_grad = true;
-    cfg.agent.behavior.reward_norm.momentum = 1.0;
-    cfg.agent.behavior.actor_ent = 1e-4;
+    // Skill agents (DIAYN, APS; seed-code §8): the reward head on stopped features (their
+    // grad_heads stay [decoder], Q9), and APS's entropy scale stays 0 (Q8: the reference sets
+    // `sf_actor_ent`, a key nothing reads).
+    let b = &mut cfg.agent.behavior;
+    cfg.agent.model.reward_grad = b.context_dim == 0;
+    b.reward_norm.momentum = 1.0;
+    b.actor_ent = if b.successor_features { 0.0 } else { 1e-4 };
     let cfg = apply_flags(cfg, a)?;
     if let Some(snap) = &snapshot {
         // Before the env is built from a config of another domain.

@@ -22,16 +22,17 @@ pub struct Descriptor {
     pub inputs: Vec<String>,
     /// The library it came from.
     pub library: PathBuf,
-    pub(crate) vtable: VtablePtr,
+    pub(crate) vtable: Vtable,
 }
 
-/// The kind-specific vtable of a validated descriptor. Libraries are never unloaded, so the
-/// references are `'static`.
+/// The kind-specific vtable of a validated descriptor, copied out of the library (the functions
+/// it points to stay valid: libraries are never unloaded). Fields appended to ABI 1 that the
+/// plugin's `struct_size` does not cover are NULL in the copy.
 #[derive(Debug, Clone, Copy)]
-pub(crate) enum VtablePtr {
-    Explorer(&'static RvExplorerVtable),
-    Planner(&'static RvPlannerVtable),
-    Env(&'static RvEnvVtable),
+pub(crate) enum Vtable {
+    Explorer(RvExplorerVtable),
+    Planner(RvPlannerVtable),
+    Env(RvEnvVtable),
 }
 
 /// A loaded plugin library: its path, SDK canary and validated descriptors.
@@ -77,23 +78,33 @@ fn is_reverse_dns(id: &str) -> bool {
         })
 }
 
-/// The vtable at `p` as a `T`, once its leading `struct_size` (read alone, through a `u32`, so a
-/// short vtable is never viewed as a whole `T`) covers ABI 1's `T`.
+/// A copy of the vtable at `p` as a `T`, once its leading `struct_size` (read alone, through a
+/// `u32`, so a short vtable is never viewed as a whole `T`) covers ABI 1's first `min` bytes;
+/// the bytes past `struct_size` (fields appended since) stay zero, i.e. NULL.
 ///
 /// # Safety
-/// `p` must point to a plugin vtable (every one starts with its `u32` struct_size) valid for
-/// the process, of `struct_size` bytes.
-unsafe fn sized_vtable<T>(p: *const core::ffi::c_void) -> Result<&'static T, String> {
+/// `p` must point to a plugin vtable (every one starts with its `u32` struct_size) of
+/// `struct_size` bytes, and `T` must be a vtable struct: a `u32` and optional function pointers,
+/// for which all-zero bytes are valid.
+unsafe fn sized_vtable<T: Copy>(p: *const core::ffi::c_void, min: usize) -> Result<T, String> {
     // SAFETY: a vtable starts with its u32 struct_size (the caller).
-    let size = unsafe { *(p as *const u32) };
-    let min = core::mem::size_of::<T>();
-    if (size as usize) < min {
+    let size = unsafe { *(p as *const u32) } as usize;
+    if size < min {
         return Err(format!(
             "vtable struct_size {size} is smaller than ABI {RV_ABI_VERSION}'s {min}"
         ));
     }
-    // SAFETY: the vtable holds at least size_of::<T>() bytes, valid for the process (the caller).
-    Ok(unsafe { &*(p as *const T) })
+    let mut v = core::mem::MaybeUninit::<T>::zeroed();
+    // SAFETY: the plugin's vtable holds `size` bytes (the caller); at most size_of::<T>() are
+    // copied into the zeroed `v`, which is then a valid `T` (the caller's field types).
+    unsafe {
+        core::ptr::copy_nonoverlapping(
+            p as *const u8,
+            v.as_mut_ptr() as *mut u8,
+            size.min(core::mem::size_of::<T>()),
+        );
+        Ok(v.assume_init())
+    }
 }
 
 /// Checks that required functions are present and that every capability flag matches a present
@@ -180,8 +191,10 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
     let vtable = match kind {
         Kind::Explorer => {
             // SAFETY: the vtable of its kind, valid for the process (the caller).
-            let v =
-                unsafe { sized_vtable::<RvExplorerVtable>(d.vtable) }.map_err(|r| bad(idr, r))?;
+            // `regress_context` was appended to ABI 1.
+            let min = core::mem::offset_of!(RvExplorerVtable, regress_context);
+            let v = unsafe { sized_vtable::<RvExplorerVtable>(d.vtable, min) }
+                .map_err(|r| bad(idr, r))?;
             check_vtable(
                 &[
                     ("create", v.create.is_some()),
@@ -197,10 +210,21 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
                     (RV_CAP_CONTEXT, "sample_context", v.sample_context.is_some()),
                     (RV_CAP_STATE, "save", v.save.is_some()),
                     (RV_CAP_STATE, "load", v.load.is_some()),
+                    (
+                        RV_CAP_REGRESS_CONTEXT,
+                        "regress_context",
+                        v.regress_context.is_some(),
+                    ),
                 ],
                 f,
             )
             .map_err(|r| bad(idr, r))?;
+            if f & RV_CAP_REGRESS_CONTEXT != 0 && f & RV_CAP_CONTEXT == 0 {
+                return Err(bad(
+                    idr,
+                    "RV_CAP_REGRESS_CONTEXT needs RV_CAP_CONTEXT (it chooses a context)".into(),
+                ));
+            }
             if f & RV_CAP_REWARD_VJP != 0 && f & RV_CAP_REWARD == 0 {
                 return Err(bad(idr, "reward_vjp needs reward".into()));
             }
@@ -211,12 +235,13 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
                         .into(),
                 ));
             }
-            VtablePtr::Explorer(v)
+            Vtable::Explorer(v)
         }
         Kind::Planner => {
             // SAFETY: the vtable of its kind, valid for the process (the caller).
-            let v =
-                unsafe { sized_vtable::<RvPlannerVtable>(d.vtable) }.map_err(|r| bad(idr, r))?;
+            let min = core::mem::size_of::<RvPlannerVtable>();
+            let v = unsafe { sized_vtable::<RvPlannerVtable>(d.vtable, min) }
+                .map_err(|r| bad(idr, r))?;
             check_vtable(
                 &[
                     ("create", v.create.is_some()),
@@ -232,11 +257,13 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
                 f,
             )
             .map_err(|r| bad(idr, r))?;
-            VtablePtr::Planner(v)
+            Vtable::Planner(v)
         }
         Kind::Env => {
             // SAFETY: the vtable of its kind, valid for the process (the caller).
-            let v = unsafe { sized_vtable::<RvEnvVtable>(d.vtable) }.map_err(|r| bad(idr, r))?;
+            let min = core::mem::size_of::<RvEnvVtable>();
+            let v =
+                unsafe { sized_vtable::<RvEnvVtable>(d.vtable, min) }.map_err(|r| bad(idr, r))?;
             check_vtable(
                 &[
                     ("create", v.create.is_some()),
@@ -253,7 +280,7 @@ unsafe fn descriptor(d: &RvDescriptor, path: &Path) -> Result<Descriptor, Plugin
                 f,
             )
             .map_err(|r| bad(idr, r))?;
-            VtablePtr::Env(v)
+            Vtable::Env(v)
         }
     };
     Ok(Descriptor {

@@ -147,6 +147,14 @@ pub struct FinetuneConfig {
     /// Frames before the planner takes over from the actor (the reference: 5k, "to bootstrap
     /// the reward predictor").
     pub mpc_from_frames: u64,
+    /// Skill agents (DIAYN, APS): agent steps between fresh random skills until the task's skill
+    /// is chosen (the reference's `update_skill_every_step`, 50). The choice is made at the first
+    /// agent step past the collection phase (`train.num_seed_frames`) that is a multiple of this
+    /// over the action repeat, as the reference does (step 2025).
+    pub skill_every_steps: u64,
+    /// Skill agents: at least this many replayed states (whole batches) to choose the skill from
+    /// (APS's `lstsq_batch_size`, 4096).
+    pub skill_regress_states: usize,
 }
 
 impl Default for FinetuneConfig {
@@ -159,6 +167,8 @@ impl Default for FinetuneConfig {
             planner_config: String::new(),
             planner_value: true,
             mpc_from_frames: 5000,
+            skill_every_steps: 50,
+            skill_regress_states: 4096,
         }
     }
 }
@@ -517,6 +527,11 @@ impl Config {
         c.adam("agent.behavior.critic_opt", &b.critic_opt);
         if let Some(e) = &self.explore {
             c.at_least("explore.context_every_steps", e.context_every_steps, 1);
+        }
+        if let Some(f) = &self.finetune {
+            c.at_least("finetune.skill_every_steps", f.skill_every_steps, 1);
+            let n = f.skill_regress_states;
+            c.size("finetune.skill_regress_states", n, 1, 1 << 20);
         }
         c.0.map_or(Ok(()), Err)
     }

@@ -394,6 +394,33 @@ impl Dreamer {
         Ok((actor_loss, critic_loss, ac, imag))
     }
 
+    /// The posterior features (B·T, F) of a replayed batch, without a graph.
+    pub fn posterior_feat(&self, batch: &Batch, noise: &mut dyn Noise) -> Result<Tensor> {
+        let wm = &self.wm_frozen;
+        let (b, t) = batch.dims();
+        let embed = wm.embed(&batch.obs)?;
+        let observed = wm
+            .rssm
+            .observe(&embed, &batch.action, &batch.is_first, noise)?;
+        observed.feat()?.reshape((b * t, wm.feat_dim()))
+    }
+
+    /// log π(a_n | feat_n, e_k) (N, K): the actor's log-likelihood of each action (N, A) at
+    /// its features (N, F) under each unit context e_k (a skill agent's skill choice).
+    pub fn unit_context_log_lik(&self, feat: &Tensor, action: &Tensor) -> Result<Tensor> {
+        let (n, k) = (feat.dim(0)?, self.cfg.behavior.context_dim);
+        let mut cols = Vec::with_capacity(k);
+        for i in 0..k {
+            let mut e = vec![0f32; k];
+            e[i] = 1.0;
+            let ctx = Tensor::from_vec(e, (1, k), &self.dev)?.broadcast_as((n, k))?;
+            let input = Tensor::cat(&[feat, &ctx], 1)?;
+            let dist = self.actor_frozen.dist(&input)?;
+            cols.push(dist.log_prob(action)?.reshape((n, 1))?);
+        }
+        Tensor::cat(&cols, 1)
+    }
+
     /// The parameters under their module names (a copy).
     pub fn parameters(&self) -> Result<Vec<(String, Tensor)>> {
         self.store.to_tensors()

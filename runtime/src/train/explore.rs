@@ -14,8 +14,8 @@ use anyhow::{bail, Context, Result};
 use candle_core::{Tensor, D};
 use reverie_sdk::author::{TensorData, TensorRef};
 use reverie_sdk::{
-    RvExplorerDims, RV_CAP_CONTEXT, RV_CAP_RANDOM_ACTIONS, RV_CAP_RELABEL, RV_CAP_REWARD,
-    RV_CAP_REWARD_VJP, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
+    RvExplorerDims, RV_CAP_CONTEXT, RV_CAP_RANDOM_ACTIONS, RV_CAP_REGRESS_CONTEXT, RV_CAP_RELABEL,
+    RV_CAP_REWARD, RV_CAP_REWARD_VJP, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
 };
 
 use super::dreamer::ImaginedReward;
@@ -216,6 +216,28 @@ impl ExplorerHost {
     /// A fresh context (an episode's skill).
     pub fn sample_context(&mut self) -> Result<Vec<f32>> {
         Ok(self.plugin.sample_context()?)
+    }
+
+    /// Whether the explorer can choose a task's context (`RV_CAP_REGRESS_CONTEXT`).
+    pub fn regresses_context(&self) -> bool {
+        self.desc.flags & RV_CAP_REGRESS_CONTEXT != 0
+    }
+
+    /// The context that best solves a task, from `N` replayed steps: posterior features
+    /// `feat` (N, F), the task's `reward` (N) and `log_lik` (N, K), the actor's log-likelihood
+    /// of each replayed action under each unit context.
+    pub fn regress_context(
+        &mut self,
+        feat: &Tensor,
+        reward: &Tensor,
+        log_lik: &Tensor,
+    ) -> Result<Vec<f32>> {
+        let inputs = [
+            Input::of("feat", feat)?,
+            Input::of("reward", reward)?,
+            Input::of("log_lik", log_lik)?,
+        ];
+        Ok(self.plugin.regress_context(&views(&inputs))?)
     }
 
     /// The plugin's state blob, if it keeps one (`RV_CAP_STATE`).

@@ -47,8 +47,27 @@ pub enum Phase {
     /// `RV_CAP_RANDOM_ACTIONS` uniform actions and only the world model learns.
     Pretrain(Box<ExplorerHost>),
     /// On the env's reward from a snapshot (or from scratch): the actor, copied or fresh, acts
-    /// from the first frame; updates start after the seed frames (no random seed phase).
-    Finetune,
+    /// from the first frame; updates start after the seed frames (no random seed phase). A skill
+    /// agent's snapshot (DIAYN, APS) brings its explorer, which gives random skills until it
+    /// chooses the task's (seed-code §8).
+    Finetune(Option<Box<ExplorerHost>>),
+}
+
+impl Phase {
+    /// The phase's explorer plugin: pre-training's, or a skill agent's in fine-tuning.
+    fn explorer(&self) -> Option<&ExplorerHost> {
+        match self {
+            Phase::Pretrain(x) | Phase::Finetune(Some(x)) => Some(x),
+            _ => None,
+        }
+    }
+
+    fn explorer_mut(&mut self) -> Option<&mut ExplorerHost> {
+        match self {
+            Phase::Pretrain(x) | Phase::Finetune(Some(x)) => Some(x),
+            _ => None,
+        }
+    }
 }
 
 /// Counters and RNG states: everything besides tensors that resume needs.
@@ -75,6 +94,9 @@ pub struct TrainState {
     pub elapsed_secs: f64,
     pub last_return: Option<f64>,
     pub last_eval: Option<f64>,
+    /// The skill a fine-tuned skill agent chose for its task (seed-code §8); fixed once chosen.
+    #[serde(default)]
+    pub skill: Option<Vec<f32>>,
 }
 
 pub struct RunOptions {
@@ -191,11 +213,16 @@ fn init_from_snapshot(
             diff.join("\n  ")
         );
     }
-    if snap.agent.behavior.context_dim > 0 {
+    let (sb, b) = (&snap.agent.behavior, &cfg.agent.behavior);
+    if (sb.context_dim, sb.successor_features) != (b.context_dim, b.successor_features) {
         bail!(
-            "snapshot {name} is a skill agent's (context_dim {}); fine-tuning skill agents \
-             (DIAYN, APS) needs skill selection, which is not built yet",
-            snap.agent.behavior.context_dim
+            "snapshot {name} has behaviour heads for contexts of {} (successor features {}), \
+             this run for {} ({}); set agent.behavior.context_dim and successor_features as the \
+             snapshot's (reverie finetune does)",
+            sb.context_dim,
+            sb.successor_features,
+            b.context_dim,
+            b.successor_features
         );
     }
     let loaded = checkpoint::load(&file)?;
@@ -210,6 +237,82 @@ fn init_from_snapshot(
         .init_from(&loaded.tensors, &modules)
         .with_context(|| format!("copying {modules:?} from snapshot {name}"))?;
     Ok(())
+}
+
+/// The explorer a skill agent's snapshot was pre-trained with (DIAYN, APS), restored from the
+/// snapshot: it samples skills during fine-tuning until it chooses the task's (seed-code §8).
+fn skill_explorer(
+    registry: &Registry,
+    f: &super::config::FinetuneConfig,
+    agent: &Dreamer,
+    seed: u64,
+) -> Result<ExplorerHost> {
+    let k = agent.cfg.behavior.context_dim;
+    if f.from.is_empty() {
+        bail!(
+            "agent.behavior.context_dim = {k} makes a skill agent, whose skills come from its \
+             pre-trained explorer: set finetune.from to a DIAYN or APS snapshot, or context_dim = 0"
+        );
+    }
+    let dir = Path::new(&f.from);
+    let name = dir.display();
+    let md = checkpoint::read_metadata(&dir.join(checkpoint::AGENT_FILE))
+        .with_context(|| format!("reading the snapshot {name}"))?;
+    let (id, version) = match (md.get("explorer"), md.get("explorer_version")) {
+        (Some(i), Some(v)) => (i, v),
+        _ => bail!("snapshot {name} has skill heads (context_dim {k}) but names no explorer"),
+    };
+    let snap: Config = serde_json::from_str(md.get("config").context("snapshot has no config")?)?;
+    let desc = explore::resolve(registry, id)?;
+    if desc.version != *version {
+        bail!(
+            "snapshot {name} was pre-trained with explorer {id} {version}, but {} is loaded; \
+             fine-tune it with the plugin version that wrote it",
+            desc.version
+        );
+    }
+    if desc.flags & reverie_sdk::RV_CAP_REGRESS_CONTEXT == 0 {
+        bail!(
+            "explorer {id} gives skills but cannot choose one for a task (no regress_context), \
+             so snapshot {name} cannot be fine-tuned"
+        );
+    }
+    let config = snap.explore.map(|e| e.config).unwrap_or_default();
+    let mut x = ExplorerHost::new(desc, &config, &agent.wm, seed)
+        .with_context(|| format!("creating explorer {id}"))?;
+    let state = checkpoint::load(&dir.join(checkpoint::STATE_FILE))?;
+    if let Some(blob) = state.tensors.get("explorer_state") {
+        x.load(&blob.to_vec1::<u8>()?)
+            .with_context(|| format!("restoring explorer {id} from snapshot {name}"))?;
+    }
+    Ok(x)
+}
+
+/// A skill agent's reward once its skill is chosen: the reward head's, every imagination start
+/// conditioned on that skill (seed-code §8).
+struct ChosenSkill {
+    head: reverie_nn::Mlp,
+    skill: Tensor,
+}
+
+impl ImaginedReward for ChosenSkill {
+    fn reward(&mut self, imag: &crate::behavior::Imagined) -> Result<Tensor> {
+        Ok(imag.per_step(&self.head)?)
+    }
+
+    /// None: the head's reward is in the actor's graph already (as without a source).
+    fn vjp(
+        &mut self,
+        _imag: &crate::behavior::Imagined,
+        _grad: &Tensor,
+    ) -> Result<Option<Vec<(Tensor, Tensor)>>> {
+        Ok(None)
+    }
+
+    fn contexts(&mut self, n: usize) -> Result<Option<Tensor>> {
+        let k = self.skill.dim(1)?;
+        Ok(Some(self.skill.broadcast_as((n, k))?.contiguous()?))
+    }
 }
 
 /// Observed steps before the open-loop prediction starts (Dreamer's report uses 5).
@@ -260,7 +363,13 @@ impl Trainer {
                 if !f.from.is_empty() && !Self::has_checkpoint(&dir) {
                     init_from_snapshot(&mut agent, &cfg, &space, action_dim, f)?;
                 }
-                Phase::Finetune
+                let skills = if cfg.agent.behavior.context_dim > 0 {
+                    let seed = cfg.train.seed ^ 0xE8_9105E5;
+                    Some(Box::new(skill_explorer(&registry, f, &agent, seed)?))
+                } else {
+                    None
+                };
+                Phase::Finetune(skills)
             }
             (None, None) => Phase::Supervised,
             (Some(e), None) => {
@@ -352,6 +461,7 @@ impl Trainer {
             elapsed_secs: 0.0,
             last_return: None,
             last_eval: None,
+            skill: None,
         };
         Ok(Trainer {
             cfg,
@@ -420,7 +530,7 @@ impl Trainer {
                 Tensor::from_vec(blob, n, &self.dev)?,
             ));
         }
-        if let Phase::Pretrain(x) = &self.phase {
+        if let Some(x) = self.phase.explorer() {
             let d = x.descriptor();
             md.insert("explorer".into(), d.id.clone());
             md.insert("explorer_version".into(), d.version.clone());
@@ -513,7 +623,7 @@ impl Trainer {
         if let (Some(p), Some(blob)) = (&mut self.planner, s.tensors.get("planner_state")) {
             p.load(&blob.to_vec1::<u8>()?)?;
         }
-        if let Phase::Pretrain(x) = &mut self.phase {
+        if let Some(x) = self.phase.explorer_mut() {
             let d = x.descriptor();
             let (id, version) = (a.meta("explorer")?, a.meta("explorer_version")?);
             if id != d.id || version != d.version {
@@ -542,16 +652,27 @@ impl Trainer {
         let mut rng = Rng::new(seed ^ 0x5EED_E7A1);
         let mut obs = env.observation_buffers();
         let mut total = 0.0;
+        // A skill agent acts with its chosen skill, or before the choice with one random skill
+        // for the whole evaluation (the reference's `init_meta`), and plans only once chosen.
+        let skill = match (&self.st.skill, &mut self.phase) {
+            (Some(s), _) => Some(s.clone()),
+            (None, Phase::Finetune(Some(x))) => Some(x.sample_context()?),
+            _ => None,
+        };
+        let plans = self.skill_chosen();
         for _ in 0..n {
             env.reset(&mut obs)?;
             let mut st = self.initial_act_state()?;
+            if let Some(s) = &skill {
+                self.agent.set_act_context(&mut st, s)?;
+            }
             let mut first = true;
             let mut ret = 0.0f64;
             loop {
                 let o = obs_tensor(&obs, &self.space, &self.dev)?;
                 // Evaluation plans whenever the run has a planner (the reference's eval with mpc).
                 let a = match &mut self.planner {
-                    Some(p) => {
+                    Some(p) if plans => {
                         let value = self.cfg.finetune.as_ref().is_none_or(|f| f.planner_value);
                         let mut a = vec![0.0; self.action_dim];
                         let step = (&o, first);
@@ -568,7 +689,7 @@ impl Trainer {
                         )?;
                         a
                     }
-                    None => self.agent.act(&o, first, &mut st, false, &mut rng)?,
+                    _ => self.agent.act(&o, first, &mut st, false, &mut rng)?,
                 };
                 first = false;
                 let s = env.step(&a, &mut obs)?;
@@ -610,8 +731,13 @@ impl Trainer {
             .sample(&mut self.rng_replay, tc.batch_size, tc.batch_length)?;
         let mut batch = batch_tensors(&raw, &self.space, self.action_dim, &self.dev)?;
         let mut extra = Vec::new();
+        // A skill agent in fine-tuning: its chosen skill, if chosen yet.
+        let skill = match &self.phase {
+            Phase::Finetune(Some(_)) => Some(self.st.skill.clone()),
+            _ => None,
+        };
         let mut explorer = match &mut self.phase {
-            Phase::Supervised | Phase::Finetune => None,
+            Phase::Supervised | Phase::Finetune(_) => None,
             Phase::Pretrain(x) => Some(x.as_mut()),
         };
         let relabels = explorer.as_ref().is_some_and(|x| x.relabels());
@@ -624,9 +750,20 @@ impl Trainer {
         }
         let start = out.observed.flat_states()?;
         drop(out);
-        match explorer {
-            Some(x) if x.random_actions() => {}
-            Some(x) if x.rewards_imagination() => {
+        match (explorer, skill) {
+            // Until its skill is chosen, a skill agent trains only the world model (§8).
+            (_, Some(None)) => {}
+            (_, Some(Some(s))) => {
+                let k = s.len();
+                let mut source = ChosenSkill {
+                    head: self.agent.wm_frozen.reward.clone(),
+                    skill: Tensor::from_vec(s, (1, k), &self.dev)?,
+                };
+                self.agent
+                    .update_behavior(&start, Some(&mut source), &mut self.rng, m)?;
+            }
+            (Some(x), None) if x.random_actions() => {}
+            (Some(x), None) if x.rewards_imagination() => {
                 let source: &mut dyn ImaginedReward = x;
                 self.agent
                     .update_behavior(&start, Some(source), &mut self.rng, m)?;
@@ -671,17 +808,74 @@ impl Trainer {
         Ok(self.agent.initial_act_state()?)
     }
 
-    /// A skill explorer's fresh context, which the actor is conditioned on from now (empty
-    /// without one).
+    /// A skill explorer's fresh context, or a fine-tuned skill agent's chosen skill, which the
+    /// actor is conditioned on from now (empty without one).
     fn next_context(&mut self, act: &mut ActState) -> Result<Vec<f32>> {
-        match &mut self.phase {
-            Phase::Pretrain(x) if x.context_dim() > 0 => {
-                let c = x.sample_context()?;
-                self.agent.set_act_context(act, &c)?;
-                Ok(c)
-            }
-            _ => Ok(vec![]),
+        let c = match (&self.st.skill, self.phase.explorer_mut()) {
+            (Some(s), _) => s.clone(),
+            (None, Some(x)) if x.context_dim() > 0 => x.sample_context()?,
+            _ => return Ok(vec![]),
+        };
+        self.agent.set_act_context(act, &c)?;
+        Ok(c)
+    }
+
+    /// Whether the policy may plan: always, but for a skill agent before its skill is chosen
+    /// (the reference's `plan` falls back to `act` then).
+    fn skill_chosen(&self) -> bool {
+        !matches!(self.phase, Phase::Finetune(Some(_))) || self.st.skill.is_some()
+    }
+
+    /// Whether a fine-tuned skill agent chooses its skill at this step: the first agent step
+    /// past the collection phase at a multiple of `skill_every_steps` over the action repeat
+    /// (the reference's `global_step > num_init_frames // repeat` and
+    /// `global_step % (update_skill_every_step // repeat) == 0`, step 2025).
+    fn skill_due(&self) -> bool {
+        let (Phase::Finetune(Some(_)), Some(f), None) =
+            (&self.phase, &self.cfg.finetune, &self.st.skill)
+        else {
+            return false;
+        };
+        let ar = self.action_repeat;
+        let every = (f.skill_every_steps / ar).max(1);
+        self.st.step > self.cfg.train.num_seed_frames / ar
+            && self.st.step.is_multiple_of(every)
+            && self.replay.can_sample(self.cfg.train.batch_length)
+    }
+
+    /// Chooses a fine-tuned skill agent's skill (seed-code §8): replayed batches of at least
+    /// `finetune.skill_regress_states` states, their posterior features, rewards and the actor's
+    /// log-likelihood of their actions under each unit skill, handed to the explorer.
+    fn choose_skill(&mut self) -> Result<()> {
+        let (tc, want) = match &self.cfg.finetune {
+            Some(f) => (&self.cfg.train, f.skill_regress_states),
+            None => return Ok(()),
+        };
+        let (mut feats, mut rewards, mut actions) = (vec![], vec![], vec![]);
+        let mut n = 0;
+        while n < want {
+            let raw = self
+                .replay
+                .sample(&mut self.rng_replay, tc.batch_size, tc.batch_length)?;
+            let batch = batch_tensors(&raw, &self.space, self.action_dim, &self.dev)?;
+            let feat = self.agent.posterior_feat(&batch, &mut self.rng)?;
+            n += feat.dim(0)?;
+            feats.push(feat);
+            rewards.push(batch.reward.flatten_all()?);
+            actions.push(batch.action.flatten_to(1)?);
         }
+        let feat = Tensor::cat(&feats, 0)?;
+        let action = Tensor::cat(&actions, 0)?;
+        let log_lik = self.agent.unit_context_log_lik(&feat, &action)?;
+        let reward = Tensor::cat(&rewards, 0)?;
+        let Some(x) = self.phase.explorer_mut() else {
+            return Ok(());
+        };
+        let skill = x
+            .regress_context(&feat, &reward, &log_lik)
+            .context("choosing the task's skill")?;
+        self.st.skill = Some(skill);
+        Ok(())
     }
 
     /// Whether the env's reward may be read at all (not in reward-free pre-training).
@@ -798,11 +992,11 @@ impl Trainer {
             let s: &[f32] = if use_state { &obs.state } else { &[] };
             ep.push(px, s, a, r, d, c);
         };
-        let context_every = self
-            .cfg
-            .explore
-            .as_ref()
-            .map_or(1, |e| e.context_every_steps.max(1));
+        let context_every = match (&self.cfg.explore, &self.cfg.finetune) {
+            (Some(e), _) => e.context_every_steps.max(1),
+            (None, Some(f)) => f.skill_every_steps.max(1),
+            (None, None) => 1,
+        };
         let evaluates = tc.eval_every_frames > 0 && !self.reward_free();
         loop {
             // Episode start.
@@ -819,15 +1013,19 @@ impl Trainer {
                     self.write_eval()?;
                     self.st.next_eval_frame += tc.eval_every_frames;
                 }
-                if !first && self.st.step.is_multiple_of(context_every) {
+                if self.skill_due() {
+                    self.choose_skill()?;
+                    context = self.next_context(&mut act)?;
+                } else if !first && self.st.step.is_multiple_of(context_every) {
                     context = self.next_context(&mut act)?;
                 }
-                let seeding = frames < tc.num_seed_frames && !matches!(self.phase, Phase::Finetune);
+                let seeding =
+                    frames < tc.num_seed_frames && !matches!(self.phase, Phase::Finetune(_));
                 let planning = self
                     .cfg
                     .finetune
                     .as_ref()
-                    .filter(|f| frames >= f.mpc_from_frames);
+                    .filter(|f| frames >= f.mpc_from_frames && self.skill_chosen());
                 let action = if seeding || self.acts_randomly() {
                     self.rng.uniform_vec(self.action_dim, -1.0, 1.0)
                 } else {

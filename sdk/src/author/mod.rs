@@ -146,6 +146,8 @@ pub trait Explorer: Sized + 'static {
     const HAS_CONTEXT: bool = false;
     /// The plugin has state worth checkpointing ([`save`](Self::save) / [`load`](Self::load)).
     const HAS_STATE: bool = false;
+    /// The plugin implements [`regress_context`](Self::regress_context) (needs `HAS_CONTEXT`).
+    const HAS_REGRESS_CONTEXT: bool = false;
 
     /// Creates an instance from a TOML config (possibly empty) and the model's dims.
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self>;
@@ -175,6 +177,11 @@ pub trait Explorer: Sized + 'static {
     /// Samples a context for a new episode.
     fn sample_context(&mut self, _out: &mut [f32]) -> PluginResult<()> {
         Err(PluginError::unsupported("sample_context"))
+    }
+    /// The context that best solves a task, from `N` replayed steps: `feat` `[N, F]`, `reward`
+    /// `[N]` and `log_lik` `[N, K]` (see `rv_explorer_vtable_t::regress_context`).
+    fn regress_context(&mut self, _inputs: &Inputs<'_>, _out: &mut [f32]) -> PluginResult<()> {
+        Err(PluginError::unsupported("regress_context"))
     }
     /// Serialises the state.
     fn save(&self) -> PluginResult<Vec<u8>> {

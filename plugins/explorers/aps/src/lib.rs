@@ -22,14 +22,14 @@ use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::pbe::Pbe;
 use reverie_explorer_common::{
     check_out, decode_state, encode_state, insert_orthogonal, insert_zeros, internal, parse_config,
-    rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
+    regress_inputs, rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
 };
 use reverie_nn::norm::RunningMeanStd;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
 use reverie_sdk::author::{Inputs, OutTensor};
 use reverie_sdk::{
-    Explorer, Meta, PluginError, PluginResult, RvExplorerDims, RV_CAP_CONTEXT, RV_CAP_REWARD,
-    RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
+    Explorer, Meta, PluginError, PluginResult, RvExplorerDims, RV_CAP_CONTEXT,
+    RV_CAP_REGRESS_CONTEXT, RV_CAP_REWARD, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
 };
 use serde::Deserialize;
 
@@ -43,7 +43,11 @@ const CHUNK_ROWS: usize = 8192;
 const NORM_EPS: f64 = 1e-12;
 
 /// The capability bits the descriptor gets (for tests).
-pub const FLAGS: u64 = RV_CAP_REWARD | RV_CAP_CONTEXT | RV_CAP_STATE | RV_CAP_SUCCESSOR_FEATURES;
+pub const FLAGS: u64 = RV_CAP_REWARD
+    | RV_CAP_CONTEXT
+    | RV_CAP_STATE
+    | RV_CAP_SUCCESSOR_FEATURES
+    | RV_CAP_REGRESS_CONTEXT;
 
 /// The TOML config (every key optional).
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -245,6 +249,34 @@ impl Aps {
         Ok(out)
     }
 
+    /// The task's skill from `n` replayed posterior features `[n, F]` and their rewards
+    /// (seed-code §8): the least-squares w of `reward (n×1) · w ≈ φ̂(feat) (n×K)`, which is
+    /// Σ r_i φ̂_i / Σ r_i², normalised, so Σ r_i φ̂_i / ‖Σ r_i φ̂_i‖ (φ̂ = φ/‖φ‖). `None` when that
+    /// sum is zero (all rewards 0), where the reference's normalisation gives NaN.
+    pub fn task_skill(
+        &self,
+        feat: &[f32],
+        reward: &[f32],
+        n: usize,
+    ) -> PluginResult<Option<Vec<f32>>> {
+        let kd = self.skill_dim;
+        let rep = self.features(feat, n)?;
+        let mut w = vec![0f64; kd];
+        for (p, &r) in rep.chunks_exact(kd).zip(reward) {
+            let norm = p
+                .iter()
+                .map(|&v| v as f64 * v as f64)
+                .sum::<f64>()
+                .sqrt()
+                .max(NORM_EPS);
+            for (wi, &pi) in w.iter_mut().zip(p) {
+                *wi += r as f64 * pi as f64 / norm;
+            }
+        }
+        let norm = w.iter().map(|v| v * v).sum::<f64>().sqrt();
+        Ok((norm > 0.0 && norm.is_finite()).then(|| w.iter().map(|v| (v / norm) as f32).collect()))
+    }
+
     /// The two reward terms of each of the `n` states: the particle entropy of φ (updating the
     /// running mean when `knn_rms`) and `context · φ/‖φ‖`.
     pub fn reward_terms(
@@ -313,6 +345,7 @@ impl Explorer for Aps {
     const HAS_REWARD: bool = true;
     const HAS_CONTEXT: bool = true;
     const HAS_STATE: bool = true;
+    const HAS_REGRESS_CONTEXT: bool = true;
 
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self> {
         let cfg: ApsConfig = parse_config(config_toml, "aps")?;
@@ -387,6 +420,24 @@ impl Explorer for Aps {
                 return Ok(());
             }
         }
+    }
+
+    /// [`Aps::task_skill`]; when every replayed reward is 0 there is no direction to regress,
+    /// and a fresh skill is drawn instead.
+    fn regress_context(&mut self, inputs: &Inputs<'_>, out: &mut [f32]) -> PluginResult<()> {
+        let r = regress_inputs(inputs, self.feat_dim, self.skill_dim)?;
+        if out.len() != self.skill_dim {
+            return Err(PluginError::invalid(format!(
+                "regress_context: the output has {} values, context_dim is {}",
+                out.len(),
+                self.skill_dim
+            )));
+        }
+        match self.task_skill(r.feat, r.reward, r.n)? {
+            Some(w) => out.copy_from_slice(&w),
+            None => self.sample_context(out)?,
+        }
+        Ok(())
     }
 
     fn save(&self) -> PluginResult<Vec<u8>> {

@@ -7,8 +7,8 @@ use reverie_explorer_aps::{Aps, FLAGS};
 use reverie_explorer_common::testing::{descriptor, dims, with_out, Owned};
 use reverie_nn::Rng;
 use reverie_sdk::{
-    Explorer, RV_CAP_CONTEXT, RV_CAP_REWARD, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
-    RV_ERR_CONFIG, RV_ERR_INVALID_ARGUMENT, RV_ERR_STATE,
+    Explorer, RV_CAP_CONTEXT, RV_CAP_REGRESS_CONTEXT, RV_CAP_REWARD, RV_CAP_STATE,
+    RV_CAP_SUCCESSOR_FEATURES, RV_ERR_CONFIG, RV_ERR_INVALID_ARGUMENT, RV_ERR_STATE,
 };
 
 const S: u32 = 6;
@@ -151,6 +151,65 @@ fn phi_learns_the_skill_direction_and_the_task_term_rewards_it() {
     );
     assert!((me - want_me).abs() < 1e-6, "{me} vs {want_me}");
     assert_eq!(metric(&m, "aps_knn_mean").unwrap(), p.knn_rms().0);
+}
+
+/// `regress_context`'s inputs for replayed steps of `data` (flattened) with rewards `reward`.
+fn regress(data: &Owned, reward: Vec<f32>) -> Owned {
+    let n = reward.len();
+    Owned::new()
+        .with("feat", &[n, F], data.data("feat").to_vec())
+        .with("reward", &[n], reward)
+        .with("log_lik", &[n, K], vec![0.0; n * K])
+}
+
+#[test]
+fn the_task_skill_is_the_direction_the_rewarded_states_were_reached_by() {
+    let mut p = Aps::create(CFG, &dims(S, D, 8, 2, 1)).unwrap();
+    let mut rng = Rng::new(9);
+    for _ in 0..200 {
+        p.train(&batch(&mut rng, 8, 10).inputs()).unwrap();
+    }
+    // Replayed states of random skills, rewarded by how far their skill points along `goal`:
+    // the least-squares skill is (nearly) `goal`.
+    let goal = unit(&mut rng);
+    let data = batch(&mut rng, 64, 10);
+    let reward: Vec<f32> = data
+        .data("context")
+        .chunks_exact(K)
+        .map(|z| z.iter().zip(&goal).map(|(a, b)| a * b).sum::<f32>())
+        .collect();
+    let mut w = vec![0f32; K];
+    p.regress_context(&regress(&data, reward.clone()).inputs(), &mut w)
+        .unwrap();
+    let norm = w.iter().map(|v| v * v).sum::<f32>().sqrt();
+    let cos: f32 = w.iter().zip(&goal).map(|(a, b)| a * b).sum();
+    assert!((norm - 1.0).abs() < 1e-5, "norm {norm}");
+    assert!(cos > 0.95, "cos(w, goal) = {cos}, w {w:?}");
+    // A positive scale of the rewards changes nothing; their negation flips the skill.
+    let scaled: Vec<f32> = reward.iter().map(|r| 7.0 * r).collect();
+    let neg: Vec<f32> = reward.iter().map(|r| -r).collect();
+    let mut w2 = vec![0f32; K];
+    p.regress_context(&regress(&data, scaled).inputs(), &mut w2)
+        .unwrap();
+    for (a, b) in w.iter().zip(&w2) {
+        assert!((a - b).abs() < 1e-5, "{w:?} vs {w2:?}");
+    }
+    p.regress_context(&regress(&data, neg).inputs(), &mut w2)
+        .unwrap();
+    for (a, b) in w.iter().zip(&w2) {
+        assert!((a + b).abs() < 1e-5, "{w:?} vs {w2:?}");
+    }
+    // No reward at all: no direction; a fresh unit skill instead of the reference's NaN.
+    let n = 640;
+    p.regress_context(&regress(&data, vec![0.0; n]).inputs(), &mut w2)
+        .unwrap();
+    let norm = w2.iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-5, "{w2:?}");
+    // Inputs that disagree on N are refused by name.
+    let bad = regress(&data, vec![1.0; n]).with("reward", &[n - 1], vec![1.0; n - 1]);
+    let e = p.regress_context(&bad.inputs(), &mut w2).unwrap_err();
+    assert_eq!(e.status, RV_ERR_INVALID_ARGUMENT);
+    assert!(e.message.contains("disagree on N"), "{}", e.message);
 }
 
 #[test]
@@ -344,7 +403,11 @@ fn descriptor_declares_reward_context_state_and_successor_features() {
     assert_eq!(id, "org.reverie.explorer.aps");
     assert_eq!(
         flags,
-        RV_CAP_REWARD | RV_CAP_CONTEXT | RV_CAP_STATE | RV_CAP_SUCCESSOR_FEATURES
+        RV_CAP_REWARD
+            | RV_CAP_CONTEXT
+            | RV_CAP_STATE
+            | RV_CAP_SUCCESSOR_FEATURES
+            | RV_CAP_REGRESS_CONTEXT
     );
     assert_eq!(flags, FLAGS);
     assert_eq!(inputs, ["feat", "context"]);

@@ -114,6 +114,55 @@ pub fn seq_input<'a>(
     })
 }
 
+/// The `N` replayed steps `regress_context` chooses a task's context from: `feat` `[N, F]`,
+/// `reward` `[N]` and `log_lik` `[N, K]` (row-major), checked against each other.
+#[derive(Debug, Clone, Copy)]
+pub struct RegressInputs<'a> {
+    pub n: usize,
+    pub feat: &'a [f32],
+    pub reward: &'a [f32],
+    pub log_lik: &'a [f32],
+}
+
+/// Reads and checks `regress_context`'s inputs for features of `f` and contexts of `k` values.
+pub fn regress_inputs<'a>(
+    inputs: &Inputs<'a>,
+    f: usize,
+    k: usize,
+) -> PluginResult<RegressInputs<'a>> {
+    let get = |name: &str, trailing: &[usize], note: &str| {
+        let want = shape_label("N", trailing);
+        let (shape, data) = inputs.f32(name).map_err(|e| {
+            PluginError::invalid(format!(
+                "{}; regress_context needs `{name}` {want} ({note})",
+                e.message
+            ))
+        })?;
+        let shape: Vec<usize> = shape.iter().map(|&d| d as usize).collect();
+        if shape.len() != 1 + trailing.len() || shape[1..] != *trailing || shape[0] == 0 {
+            return Err(PluginError::invalid(format!(
+                "regress_context input `{name}` must be {want} with N at least 1 ({note}), got \
+                 {shape:?}"
+            )));
+        }
+        Ok((shape[0], data))
+    };
+    let (n, feat) = get("feat", &[f], "F = dims.feat_dim")?;
+    let (nr, reward) = get("reward", &[], "the task's reward of each step")?;
+    let (nl, log_lik) = get("log_lik", &[k], "K = context_dim")?;
+    if nr != n || nl != n {
+        return Err(PluginError::invalid(format!(
+            "regress_context inputs disagree on N: feat {n}, reward {nr}, log_lik {nl}"
+        )));
+    }
+    Ok(RegressInputs {
+        n,
+        feat,
+        reward,
+        log_lik,
+    })
+}
+
 /// Checks that `b` has the same two leading dimensions as `a`.
 pub fn same_lead(a: &Seq<'_>, b: &Seq<'_>) -> PluginResult<()> {
     if (a.b, a.t) != (b.b, b.t) {

@@ -16,14 +16,15 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor, Var, D};
 use reverie_explorer_common::{
     check_out, decode_state, encode_state, grad_reward, insert_orthogonal, insert_zeros, internal,
-    parse_config, rng_meta, same_lead, seq_input, to_vec, vjp_output, Seq, TrainNet,
+    parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec, vjp_output, Seq,
+    TrainNet,
 };
 use reverie_nn::layers::log_softmax;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
 use reverie_sdk::author::{Inputs, OutTensor, TensorRef};
 use reverie_sdk::{
-    Explorer, Meta, PluginError, PluginResult, RvExplorerDims, RV_CAP_CONTEXT, RV_CAP_REWARD,
-    RV_CAP_REWARD_VJP, RV_CAP_STATE,
+    Explorer, Meta, PluginError, PluginResult, RvExplorerDims, RV_CAP_CONTEXT,
+    RV_CAP_REGRESS_CONTEXT, RV_CAP_REWARD, RV_CAP_REWARD_VJP, RV_CAP_STATE,
 };
 use serde::Deserialize;
 
@@ -35,7 +36,8 @@ const STATE_VERSION: u32 = 1;
 const CHUNK_ROWS: usize = 8192;
 
 /// The capability bits the descriptor gets (for tests).
-pub const FLAGS: u64 = RV_CAP_REWARD | RV_CAP_REWARD_VJP | RV_CAP_CONTEXT | RV_CAP_STATE;
+pub const FLAGS: u64 =
+    RV_CAP_REWARD | RV_CAP_REWARD_VJP | RV_CAP_CONTEXT | RV_CAP_STATE | RV_CAP_REGRESS_CONTEXT;
 
 /// The TOML config (every key optional).
 #[derive(Clone, Debug, Deserialize, PartialEq)]
@@ -229,6 +231,29 @@ pub fn skills(context: &Seq<'_>) -> PluginResult<Vec<usize>> {
         .collect()
 }
 
+/// The task's skill from `N` replayed steps (seed-code §8): their rewards `[N]` and the
+/// log-likelihoods `[N, K]` of their actions under each skill. The reference scores skill z by
+/// `(Σ_t r (B×1) × Σ_t log π(a_t | feat_t, z) (B,)).mean()`, a product that broadcasts to B×B
+/// (quirk Q7), so score(z) = mean return · mean log-likelihood; over flattened steps that is
+/// T² · mean(r) · mean(log_lik[:, z]), the same argmax. Kept as the reference computes it: with a
+/// positive mean reward the chosen skill is the one under which the replayed actions are most
+/// likely, with a negative one the least likely. The first of equal scores wins (torch's argmax).
+pub fn choose_skill(reward: &[f32], log_lik: &[f32], k: usize) -> usize {
+    let n = reward.len().max(1) as f64;
+    let mean_r = reward.iter().map(|&r| r as f64).sum::<f64>() / n;
+    let mut mean_ll = vec![0f64; k];
+    for row in log_lik.chunks_exact(k) {
+        for (m, &l) in mean_ll.iter_mut().zip(row) {
+            *m += l as f64 / n;
+        }
+    }
+    let score: Vec<f64> = mean_ll.iter().map(|&l| mean_r * l).collect();
+    score
+        .iter()
+        .enumerate()
+        .fold(0, |b, (i, &v)| if v > score[b] { i } else { b })
+}
+
 impl Explorer for Diayn {
     const META: Meta = Meta {
         id: c"org.reverie.explorer.diayn",
@@ -242,6 +267,7 @@ impl Explorer for Diayn {
     const HAS_REWARD_VJP: bool = true;
     const HAS_CONTEXT: bool = true;
     const HAS_STATE: bool = true;
+    const HAS_REGRESS_CONTEXT: bool = true;
 
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self> {
         let cfg: DiaynConfig = parse_config(config_toml, "diayn")?;
@@ -383,6 +409,22 @@ impl Explorer for Diayn {
             )));
         }
         let z = self.rng.below(self.skill_dim as u64) as usize;
+        out.fill(0.0);
+        out[z] = 1.0;
+        Ok(())
+    }
+
+    /// The one-hot skill of [`choose_skill`] for the replayed steps.
+    fn regress_context(&mut self, inputs: &Inputs<'_>, out: &mut [f32]) -> PluginResult<()> {
+        let r = regress_inputs(inputs, self.feat_dim, self.skill_dim)?;
+        if out.len() != self.skill_dim {
+            return Err(PluginError::invalid(format!(
+                "regress_context: the output has {} values, context_dim is {}",
+                out.len(),
+                self.skill_dim
+            )));
+        }
+        let z = choose_skill(r.reward, r.log_lik, self.skill_dim);
         out.fill(0.0);
         out[z] = 1.0;
         Ok(())

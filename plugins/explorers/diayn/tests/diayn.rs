@@ -4,11 +4,11 @@
 //! bad inputs, configs and blobs.
 
 use reverie_explorer_common::testing::{descriptor, dims, rel_err, with_grad, with_out, Owned};
-use reverie_explorer_diayn::{Diayn, FLAGS};
+use reverie_explorer_diayn::{choose_skill, Diayn, FLAGS};
 use reverie_nn::Rng;
 use reverie_sdk::{
-    Explorer, RV_CAP_CONTEXT, RV_CAP_REWARD, RV_CAP_REWARD_VJP, RV_CAP_STATE, RV_ERR_CONFIG,
-    RV_ERR_INVALID_ARGUMENT, RV_ERR_STATE,
+    Explorer, RV_CAP_CONTEXT, RV_CAP_REGRESS_CONTEXT, RV_CAP_REWARD, RV_CAP_REWARD_VJP,
+    RV_CAP_STATE, RV_ERR_CONFIG, RV_ERR_INVALID_ARGUMENT, RV_ERR_STATE,
 };
 
 const S: u32 = 6;
@@ -357,10 +357,50 @@ fn descriptor_declares_reward_vjp_context_state_and_its_inputs() {
     assert_eq!(id, "org.reverie.explorer.diayn");
     assert_eq!(
         flags,
-        RV_CAP_REWARD | RV_CAP_REWARD_VJP | RV_CAP_CONTEXT | RV_CAP_STATE
+        RV_CAP_REWARD | RV_CAP_REWARD_VJP | RV_CAP_CONTEXT | RV_CAP_STATE | RV_CAP_REGRESS_CONTEXT
     );
     assert_eq!(flags, FLAGS);
     assert_eq!(inputs, ["feat", "context"]);
     let manifest = include_str!("../plugin.toml");
     assert!(manifest.contains(&format!("id = \"{id}\"")));
+}
+
+#[test]
+fn the_task_skill_is_scored_by_mean_return_times_mean_log_likelihood() {
+    // Three skills over four steps; mean log-likelihoods -2, -1 (skill 1 explains the actions
+    // best), -3; per-step products would pick skill 2 (its only likely step has the reward).
+    let log_lik = [
+        -2.0, -1.0, -0.1, //
+        -2.0, -1.0, -5.0, //
+        -2.0, -1.0, -4.0, //
+        -2.0, -1.0, -2.9,
+    ];
+    let reward = [5.0, 0.0, 0.0, 0.0];
+    assert_eq!(choose_skill(&reward, &log_lik, 3), 1);
+    // Q7: the score is mean(return) · mean(log-lik), so a negative mean return picks the skill
+    // under which the replayed actions are least likely.
+    let neg = [-5.0, 0.0, 0.0, 0.0];
+    assert_eq!(choose_skill(&neg, &log_lik, 3), 2);
+    // No reward: every score is 0 and the first skill wins, as torch's argmax.
+    assert_eq!(choose_skill(&[0.0; 4], &log_lik, 3), 0);
+
+    // Through the explorer call: a one-hot of the chosen skill, bad inputs refused by name.
+    let mut p = Diayn::create(CFG, &dims(S, D, 8, 2, 1)).unwrap();
+    let n = 4;
+    let mut ll = vec![-1.0f32; n * K];
+    for row in ll.chunks_exact_mut(K) {
+        row[2] = -0.5;
+    }
+    let inputs = Owned::new()
+        .with("feat", &[n, F], vec![0.0; n * F])
+        .with("reward", &[n], vec![1.0; n])
+        .with("log_lik", &[n, K], ll);
+    let mut out = vec![0f32; K];
+    p.regress_context(&inputs.inputs(), &mut out).unwrap();
+    assert_eq!(out, one_hot(2));
+    let e = p
+        .regress_context(&inputs.clone().without("log_lik").inputs(), &mut out)
+        .unwrap_err();
+    assert_eq!(e.status, RV_ERR_INVALID_ARGUMENT);
+    assert!(e.message.contains("`log_lik`"), "{}", e.message);
 }

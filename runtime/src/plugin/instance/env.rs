@@ -1,7 +1,7 @@
 //! The environment wrapper.
 
 use super::{create_with, cstring, host, Handle};
-use crate::plugin::library::{Descriptor, VtablePtr};
+use crate::plugin::library::{Descriptor, Vtable};
 use crate::plugin::{Kind, PluginError};
 use reverie_sdk::author::check_action;
 use reverie_sdk::*;
@@ -31,7 +31,7 @@ pub struct EnvStep {
 /// A live environment instance.
 pub struct Env {
     h: Handle,
-    vt: &'static RvEnvVtable,
+    vt: RvEnvVtable,
     spec: RvEnvSpec,
 }
 
@@ -41,7 +41,7 @@ unsafe impl Send for Env {}
 impl Env {
     /// Creates an instance of the plugin `desc` describes (normally through [`super::Registry`]).
     pub fn create(desc: Descriptor, config_toml: &str) -> Result<Self, PluginError> {
-        let VtablePtr::Env(vt) = desc.vtable else {
+        let Vtable::Env(vt) = desc.vtable else {
             return Err(PluginError::WrongKind {
                 id: desc.id,
                 expected: Kind::Env,

@@ -1,7 +1,7 @@
 //! The explorer wrapper.
 
 use super::{create_with, cstring, host, out_view, view, Handle, RawList};
-use crate::plugin::library::{Descriptor, VtablePtr};
+use crate::plugin::library::{Descriptor, Vtable};
 use crate::plugin::{Kind, PluginError};
 use reverie_sdk::author::{TensorData, TensorRef};
 use reverie_sdk::*;
@@ -9,7 +9,7 @@ use reverie_sdk::*;
 /// A live explorer instance.
 pub struct Explorer {
     h: Handle,
-    vt: &'static RvExplorerVtable,
+    vt: RvExplorerVtable,
 }
 
 // SAFETY: ABI rule: an instance may move between threads as long as calls are serial (`&mut self`).
@@ -22,7 +22,7 @@ impl Explorer {
         config_toml: &str,
         dims: RvExplorerDims,
     ) -> Result<Self, PluginError> {
-        let VtablePtr::Explorer(vt) = desc.vtable else {
+        let Vtable::Explorer(vt) = desc.vtable else {
             return Err(PluginError::WrongKind {
                 id: desc.id,
                 expected: Kind::Explorer,
@@ -213,6 +213,27 @@ impl Explorer {
         self.h
             .status("sample_context", unsafe { f(self.h.inst, &t) })?;
         self.h.finite("sample_context", "context", &out)?;
+        Ok(out)
+    }
+
+    /// The context that best solves the task of `inputs` (`feat` `[N, F]`, `reward` `[N]`,
+    /// `log_lik` `[N, K]`; `RV_CAP_REGRESS_CONTEXT`).
+    pub fn regress_context(
+        &mut self,
+        inputs: &[(&str, TensorRef<'_>)],
+    ) -> Result<Vec<f32>, PluginError> {
+        let f = self.vt.regress_context.ok_or_else(|| {
+            self.h
+                .input("this explorer does not implement `regress_context`".into())
+        })?;
+        let list = RawList::new(&self.h, inputs)?;
+        let raw = list.as_raw();
+        let mut out = vec![0f32; self.context_dim()];
+        let t = out_view(&[out.len() as i64], &mut out);
+        // SAFETY: buffers valid during the call.
+        self.h
+            .status("regress_context", unsafe { f(self.h.inst, &raw, &t) })?;
+        self.h.finite("regress_context", "context", &out)?;
         Ok(out)
     }
 

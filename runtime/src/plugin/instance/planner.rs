@@ -1,7 +1,7 @@
 //! The planner wrapper and the bridge that serves the host's model to a planner's callbacks.
 
 use super::{create_with, cstring, host, Handle};
-use crate::plugin::library::{Descriptor, VtablePtr};
+use crate::plugin::library::{Descriptor, Vtable};
 use crate::plugin::{Kind, PluginError};
 use core::ffi::c_void;
 use reverie_sdk::*;
@@ -100,7 +100,7 @@ unsafe extern "C" fn bridge_rollout(
 /// A live planner instance.
 pub struct Planner {
     h: Handle,
-    vt: &'static RvPlannerVtable,
+    vt: RvPlannerVtable,
     action_dim: usize,
 }
 
@@ -116,7 +116,7 @@ impl Planner {
         high: &[f32],
         seed: u64,
     ) -> Result<Self, PluginError> {
-        let VtablePtr::Planner(vt) = desc.vtable else {
+        let Vtable::Planner(vt) = desc.vtable else {
             return Err(PluginError::WrongKind {
                 id: desc.id,
                 expected: Kind::Planner,

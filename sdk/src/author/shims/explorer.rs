@@ -164,6 +164,24 @@ unsafe extern "C" fn explorer_sample_context<T: Explorer>(
     }
 }
 
+unsafe extern "C" fn explorer_regress_context<T: Explorer>(
+    inst: *mut RvInstance,
+    inputs: *const RvTensorList,
+    out: *const RvTensor,
+) -> RvStatus {
+    // SAFETY: the host's instance, inputs and output tensor, valid for the call (the ABI).
+    unsafe {
+        with_instance::<T>(inst, |p| {
+            let inputs = Inputs::from_raw(inputs)?;
+            let out = out
+                .as_ref()
+                .ok_or_else(|| PluginError::invalid("out_context is NULL"))?;
+            let out = out_tensor(out, "context")?;
+            p.regress_context(&inputs, out.data)
+        })
+    }
+}
+
 unsafe extern "C" fn explorer_save<T: Explorer>(
     inst: *const RvInstance,
     w: *const RvWriter,
@@ -223,6 +241,11 @@ pub(super) fn explorer_vtable<T: Explorer>() -> RvExplorerVtable {
         } else {
             None
         },
+        regress_context: if T::HAS_REGRESS_CONTEXT {
+            Some(explorer_regress_context::<T>)
+        } else {
+            None
+        },
     }
 }
 
@@ -233,4 +256,5 @@ pub(super) fn explorer_flags<T: Explorer>() -> u64 {
         | bit(T::HAS_REWARD_VJP, RV_CAP_REWARD_VJP)
         | bit(T::HAS_CONTEXT, RV_CAP_CONTEXT)
         | bit(T::HAS_STATE, RV_CAP_STATE)
+        | bit(T::HAS_REGRESS_CONTEXT, RV_CAP_REGRESS_CONTEXT)
 }
