@@ -87,6 +87,26 @@ fn drive(
     actions
 }
 
+/// The learner's own evaluation steps on `file`'s weights and the agent's random stream (seed
+/// 11), conditioned on `skill` if given.
+fn learner_actions(file: &Path, steps: usize, skill: Option<&[f32]>) -> Vec<Vec<f32>> {
+    let loaded = reverie::checkpoint::load(file).unwrap();
+    let cfg: Config = serde_json::from_str(loaded.meta("config").unwrap()).unwrap();
+    let space = serde_json::from_str(loaded.meta("obs_space").unwrap()).unwrap();
+    let mut rng = Rng::new(11);
+    let mut learner = Dreamer::new(&cfg.agent, &space, 2, &mut rng, &Device::Cpu).unwrap();
+    learner.load_parameters(&loaded.tensors).unwrap();
+    let mut noise = rng.fork();
+    let mut st = learner.initial_act_state().unwrap();
+    if let Some(s) = skill {
+        learner.set_act_context(&mut st, s).unwrap();
+    }
+    drive(file, steps, |o, first| {
+        let t = obs_tensor(o, &space, &Device::Cpu).unwrap();
+        learner.act(&t, first, &mut st, false, &mut noise).unwrap()
+    })
+}
+
 #[test]
 fn the_agent_acts_as_the_learner_does_on_states_and_pixels() {
     for preset in ["tiny", "tiny-pixels"] {
@@ -107,20 +127,7 @@ fn the_agent_acts_as_the_learner_does_on_states_and_pixels() {
             agent.step(observation(o)).unwrap().to_vec()
         });
 
-        // The learner's own evaluation step on the same weights and random stream.
-        let loaded = reverie::checkpoint::load(&file).unwrap();
-        let cfg: Config = serde_json::from_str(loaded.meta("config").unwrap()).unwrap();
-        let space = serde_json::from_str(loaded.meta("obs_space").unwrap()).unwrap();
-        let mut rng = Rng::new(11);
-        let mut learner = Dreamer::new(&cfg.agent, &space, 2, &mut rng, &Device::Cpu).unwrap();
-        learner.load_parameters(&loaded.tensors).unwrap();
-        let mut noise = rng.fork();
-        let mut st = learner.initial_act_state().unwrap();
-        let theirs = drive(&file, 40, |o, first| {
-            let t = obs_tensor(o, &space, &Device::Cpu).unwrap();
-            learner.act(&t, first, &mut st, false, &mut noise).unwrap()
-        });
-        assert_eq!(ours, theirs, "{preset}");
+        assert_eq!(ours, learner_actions(&file, 40, None), "{preset}");
         assert!(
             ours.iter().flatten().any(|&a| a.abs() > 1e-3),
             "{preset}: the actor does nothing"
@@ -282,6 +289,117 @@ fn the_budget_bounds_planning_time() {
 
 type Tensors = Vec<(String, Tensor)>;
 type Metadata = std::collections::HashMap<String, String>;
+
+/// Runs the `reverie` binary with the shared fast settings, quietly.
+fn reverie(args: &[&str]) {
+    let out = std::process::Command::new(build_dir().join("reverie"))
+        .args(args)
+        .args(reverie_tests::SMALL)
+        .arg("--quiet")
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn a_fine_tuned_skill_agent_acts_with_the_skill_it_chose() {
+    // DIAYN pre-trained on the point mass (snapshot at 600 frames), then fine-tuned, which
+    // chooses a skill at frame 450.
+    let root = tempfile::tempdir().unwrap();
+    let (pre, ft) = (root.path().join("pre"), root.path().join("ft"));
+    reverie(&[
+        "pretrain",
+        "--explorer",
+        "diayn",
+        "--preset",
+        "tiny",
+        "--env",
+        "pointmass",
+        "--frames",
+        "800",
+        "--run",
+        pre.to_str().unwrap(),
+        "--set",
+        "explore.snapshots=[600]",
+        "--set",
+        "explore.config=\"skill_dim = 4\\nhidden = 32\"",
+    ]);
+    let snap = std::fs::read_dir(pre.join("snapshots"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    reverie(&[
+        "finetune",
+        "--from",
+        snap.to_str().unwrap(),
+        "--frames",
+        "1200",
+        "--run",
+        ft.to_str().unwrap(),
+        "--set",
+        "finetune.skill_regress_states=64",
+    ]);
+    // The pre-trained snapshot has no skill for a task yet.
+    let (k, m) = open_err(&snap, options("actor"));
+    assert!(
+        k == AgentErrorKind::Checkpoint && m.contains("without a chosen skill"),
+        "{m}"
+    );
+
+    let latest = std::fs::read_to_string(ft.join("ckpt/LATEST")).unwrap();
+    let file = ft
+        .join("ckpt")
+        .join(latest.trim())
+        .join("agent.safetensors");
+    let md = reverie::checkpoint::read_metadata(&file).unwrap();
+    let skill: Vec<f32> = serde_json::from_str(&md["skill"]).unwrap();
+    let mut agent = Agent::open(&file, options("actor")).unwrap();
+    let ours = drive(&file, 40, |o, first| {
+        if first {
+            agent.reset().unwrap();
+        }
+        agent.step(observation(o)).unwrap().to_vec()
+    });
+    assert_eq!(ours, learner_actions(&file, 40, Some(&skill)));
+    // Another skill acts otherwise: the agent's actions are its own skill's.
+    let z = skill.iter().position(|&v| v == 1.0).unwrap();
+    let mut other = vec![0f32; skill.len()];
+    other[(z + 1) % skill.len()] = 1.0;
+    assert_ne!(ours, learner_actions(&file, 40, Some(&other)));
+    // Its state moves to another agent with the skill, and Dyna-MPC plans with it.
+    let state = agent.state().unwrap();
+    let mut moved = Agent::open(
+        &file,
+        AgentOptions {
+            seed: 3,
+            ..options("actor")
+        },
+    )
+    .unwrap();
+    moved.set_state(&state).unwrap();
+    let (mut env, mut obs) = env_of(&file);
+    env.reset(&mut obs).unwrap();
+    let a = agent.step(observation(&obs)).unwrap().to_vec();
+    assert_eq!(moved.step(observation(&obs)).unwrap(), &a[..]);
+    let mut planner = Agent::open(&file, quick_dyna()).unwrap();
+    let planned = drive(&file, 10, |o, _| {
+        planner.step(observation(o)).unwrap().to_vec()
+    });
+    assert!(
+        planned
+            .iter()
+            .flatten()
+            .all(|a| a.is_finite() && a.abs() <= 1.0),
+        "{planned:?}"
+    );
+}
 
 fn open_err(path: &Path, opts: AgentOptions) -> (AgentErrorKind, String) {
     match Agent::open(path, opts) {

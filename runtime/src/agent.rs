@@ -307,13 +307,29 @@ impl Agent {
         };
         let action_dim = number("action_dim")? as usize;
         let frames = number("frames")?;
-        if cfg.agent.behavior.context_dim > 0 {
-            return Err(ck(format!(
-                "{name} is a skill agent's (context_dim {}); serving one needs a skill, which the \
-                 step API does not take yet: fine-tune it on a task first",
-                cfg.agent.behavior.context_dim
-            )));
-        }
+        // A skill agent (DIAYN, APS) acts with the skill its fine-tuning chose for the task.
+        let k = cfg.agent.behavior.context_dim;
+        let skill = match (k, loaded.meta("skill")) {
+            (0, _) => None,
+            (_, Err(_)) => {
+                return Err(ck(format!(
+                    "{name} is a pre-trained skill agent's (context_dim {k}) without a chosen \
+                     skill: fine-tune it on a task (reverie finetune --from <its folder>), which \
+                     chooses one, and open that run's checkpoint"
+                )))
+            }
+            (_, Ok(text)) => {
+                let s: Vec<f32> = serde_json::from_str(text)
+                    .map_err(|e| ck(format!("{name}: metadata `skill` does not parse: {e}")))?;
+                if s.len() != k || s.iter().any(|v| !v.is_finite()) {
+                    return Err(ck(format!(
+                        "{name}: metadata `skill` must be {k} finite numbers (context_dim), got \
+                         {s:?}"
+                    )));
+                }
+                Some(s)
+            }
+        };
         let mut rng = Rng::new(options.seed);
         let mut dreamer = Dreamer::new(&cfg.agent, &obs, action_dim, &mut rng, &Device::Cpu)
             .map_err(|e| ck(format!("{name}: its config does not build a model: {e}")))?;
@@ -359,12 +375,18 @@ impl Agent {
                     })?;
                 Some(p)
             };
-            let act = if kernels::enabled() {
+            // The host engine takes no skill: a skill agent acts on the candle path.
+            let mut act = if kernels::enabled() && skill.is_none() {
                 dreamer.initial_act_state_host()
             } else {
                 dreamer.initial_act_state_candle()
             }
             .map_err(|e| ck(format!("{name}: {e}")))?;
+            if let Some(s) = &skill {
+                dreamer
+                    .set_act_context(&mut act, s)
+                    .map_err(|e| ck(format!("{name}: {e}")))?;
+            }
             slots.push(Slot {
                 act,
                 first: true,
@@ -838,7 +860,7 @@ impl Agent {
                                 deter: t(deter)?,
                             },
                             action: t(action)?,
-                            context: None,
+                            context: c.context.clone(),
                         })
                     })()
                     .map_err(|e| error(AgentErrorKind::Internal, e.to_string()))?;

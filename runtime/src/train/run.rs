@@ -530,6 +530,10 @@ impl Trainer {
                 Tensor::from_vec(blob, n, &self.dev)?,
             ));
         }
+        if let Some(skill) = &self.st.skill {
+            // What the step API acts with.
+            md.insert("skill".into(), serde_json::to_string(skill)?);
+        }
         if let Some(x) = self.phase.explorer() {
             let d = x.descriptor();
             md.insert("explorer".into(), d.id.clone());
