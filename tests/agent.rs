@@ -14,7 +14,7 @@ use reverie::train::obs::obs_tensor;
 use reverie::train::Config;
 use reverie::{Agent, AgentErrorKind, AgentOptions, AgentState, Observation};
 use reverie_nn::Rng;
-use reverie_tests::{build_dir, train_tiny, workspace};
+use reverie_tests::{build_dir, pretrain_snapshot, train_tiny, workspace};
 
 /// One tiny checkpoint per preset for the whole test binary.
 fn checkpoint(preset: &'static str) -> PathBuf {
@@ -311,30 +311,12 @@ fn a_fine_tuned_skill_agent_acts_with_the_skill_it_chose() {
     // DIAYN pre-trained on the point mass (snapshot at 600 frames), then fine-tuned, which
     // chooses a skill at frame 450.
     let root = tempfile::tempdir().unwrap();
-    let (pre, ft) = (root.path().join("pre"), root.path().join("ft"));
-    reverie(&[
-        "pretrain",
-        "--explorer",
+    let ft = root.path().join("ft");
+    let snap = pretrain_snapshot(
+        &root.path().join("pre"),
         "diayn",
-        "--preset",
-        "tiny",
-        "--env",
-        "pointmass",
-        "--frames",
-        "800",
-        "--run",
-        pre.to_str().unwrap(),
-        "--set",
-        "explore.snapshots=[600]",
-        "--set",
-        "explore.config=\"skill_dim = 4\\nhidden = 32\"",
-    ]);
-    let snap = std::fs::read_dir(pre.join("snapshots"))
-        .unwrap()
-        .next()
-        .unwrap()
-        .unwrap()
-        .path();
+        "skill_dim = 4\\nhidden = 32",
+    );
     reverie(&[
         "finetune",
         "--from",

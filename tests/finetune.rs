@@ -11,7 +11,7 @@ use reverie::plugin::Registry;
 use reverie::train::config::FinetuneConfig;
 use reverie::train::metrics::read_series;
 use reverie::train::{Config, RunOptions, Trainer};
-use reverie_tests::{build_dir, SMALL};
+use reverie_tests::{build_dir, pretrain_snapshot, SMALL};
 
 /// The shared fast settings, quiet, with metrics every 5 updates.
 fn small() -> Vec<&'static str> {
@@ -40,34 +40,7 @@ fn snapshot(root: &Path) -> PathBuf {
 
 /// [`snapshot`] with another explorer and its config (TOML, newlines escaped).
 fn explorer_snapshot(root: &Path, explorer: &str, config: &str) -> PathBuf {
-    let run = root.join(format!("pre-{explorer}"));
-    let config = format!("explore.config=\"{config}\"");
-    let mut args = vec![
-        "pretrain",
-        "--explorer",
-        explorer,
-        "--preset",
-        "tiny",
-        "--env",
-        "pointmass",
-        "--frames",
-        "800",
-        "--run",
-        run.to_str().unwrap(),
-        "--set",
-        "explore.snapshots=[600]",
-        "--set",
-        &config,
-    ];
-    args.extend(small());
-    let (ok, err) = reverie(&args);
-    assert!(ok, "{err}");
-    let snaps: Vec<_> = std::fs::read_dir(run.join("snapshots"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    assert_eq!(snaps.len(), 1);
-    snaps[0].clone()
+    pretrain_snapshot(&root.join(format!("pre-{explorer}")), explorer, config)
 }
 
 fn finetune(snap: Option<&Path>, run: &Path, extra: &[&str]) -> (bool, String) {

@@ -119,6 +119,40 @@ pub fn train_tiny(run: &Path, preset: &str) -> PathBuf {
         .join("agent.safetensors")
 }
 
+/// Pre-trains with `explorer` (its config TOML, newlines escaped for `--set`) through the built
+/// `reverie` binary: 800 frames of the tiny preset on the point mass, updates from frame 400, a
+/// snapshot at 600, into the run folder `run`; returns the snapshot's folder.
+pub fn pretrain_snapshot(run: &Path, explorer: &str, config: &str) -> PathBuf {
+    let out = Command::new(build_dir().join("reverie"))
+        .args([
+            "pretrain",
+            "--quiet",
+            "--explorer",
+            explorer,
+            "--preset",
+            "tiny",
+        ])
+        .args(["--env", "pointmass", "--frames", "800", "--run"])
+        .arg(run)
+        .args(["--set", "explore.snapshots=[600]", "--set"])
+        .arg(format!("explore.config=\"{config}\""))
+        .args(SMALL)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("run reverie");
+    assert!(
+        out.status.success(),
+        "reverie pretrain failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let snaps: Vec<_> = std::fs::read_dir(run.join("snapshots"))
+        .expect("the run's snapshots/")
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(snaps.len(), 1, "{snaps:?}");
+    snaps[0].clone()
+}
+
 /// The last line of `examples/c/host.c`'s output (`episodes N return_mean R step_ms_p50 X
 /// step_ms_p99 Y`) as key → value.
 pub fn host_summary(stdout: &str) -> std::collections::HashMap<String, f64> {

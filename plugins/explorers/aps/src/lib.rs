@@ -21,8 +21,8 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::pbe::Pbe;
 use reverie_explorer_common::{
-    check_out, decode_state, encode_state, insert_orthogonal, insert_zeros, internal, parse_config,
-    regress_inputs, rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
+    check_context_out, check_out, decode_state, encode_state, insert_orthogonal, insert_zeros,
+    internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
 };
 use reverie_nn::norm::RunningMeanStd;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -263,12 +263,7 @@ impl Aps {
         let rep = self.features(feat, n)?;
         let mut w = vec![0f64; kd];
         for (p, &r) in rep.chunks_exact(kd).zip(reward) {
-            let norm = p
-                .iter()
-                .map(|&v| v as f64 * v as f64)
-                .sum::<f64>()
-                .sqrt()
-                .max(NORM_EPS);
+            let norm = phi_norm(p);
             for (wi, &pi) in w.iter_mut().zip(p) {
                 *wi += r as f64 * pi as f64 / norm;
             }
@@ -309,18 +304,22 @@ impl Aps {
             .chunks_exact(kd)
             .zip(context.chunks_exact(kd))
             .map(|(p, z)| {
-                let norm = p
-                    .iter()
-                    .map(|&v| v as f64 * v as f64)
-                    .sum::<f64>()
-                    .sqrt()
-                    .max(NORM_EPS);
+                let norm = phi_norm(p);
                 let dot: f64 = p.iter().zip(z).map(|(&a, &b)| a as f64 * b as f64).sum();
                 (dot / norm) as f32
             })
             .collect();
         Ok((entropy, task))
     }
+}
+
+/// `max(‖p‖, 1e-12)` of one φ row: what torch's `F.normalize` divides by.
+fn phi_norm(p: &[f32]) -> f64 {
+    p.iter()
+        .map(|&v| v as f64 * v as f64)
+        .sum::<f64>()
+        .sqrt()
+        .max(NORM_EPS)
 }
 
 /// `x / max(‖x‖, 1e-12)` along the last dimension (torch's `F.normalize`), differentiable.
@@ -405,13 +404,7 @@ impl Explorer for Aps {
 
     /// z ~ N(0, I), L2-normalised.
     fn sample_context(&mut self, out: &mut [f32]) -> PluginResult<()> {
-        if out.len() != self.skill_dim {
-            return Err(PluginError::invalid(format!(
-                "sample_context: the output has {} values, context_dim is {}",
-                out.len(),
-                self.skill_dim
-            )));
-        }
+        check_context_out(out, self.skill_dim, "sample_context")?;
         loop {
             self.rng.normal_fill(out);
             let norm = out.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
@@ -426,13 +419,7 @@ impl Explorer for Aps {
     /// and a fresh skill is drawn instead.
     fn regress_context(&mut self, inputs: &Inputs<'_>, out: &mut [f32]) -> PluginResult<()> {
         let r = regress_inputs(inputs, self.feat_dim, self.skill_dim)?;
-        if out.len() != self.skill_dim {
-            return Err(PluginError::invalid(format!(
-                "regress_context: the output has {} values, context_dim is {}",
-                out.len(),
-                self.skill_dim
-            )));
-        }
+        check_context_out(out, self.skill_dim, "regress_context")?;
         match self.task_skill(r.feat, r.reward, r.n)? {
             Some(w) => out.copy_from_slice(&w),
             None => self.sample_context(out)?,

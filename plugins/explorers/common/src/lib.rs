@@ -163,6 +163,17 @@ pub fn regress_inputs<'a>(
     })
 }
 
+/// Checks that a context output of `call` (`sample_context`, `regress_context`) holds `k` values.
+pub fn check_context_out(out: &[f32], k: usize, call: &str) -> PluginResult<()> {
+    if out.len() != k {
+        return Err(PluginError::invalid(format!(
+            "{call}: the output has {} values, context_dim is {k}",
+            out.len()
+        )));
+    }
+    Ok(())
+}
+
 /// Checks that `b` has the same two leading dimensions as `a`.
 pub fn same_lead(a: &Seq<'_>, b: &Seq<'_>) -> PluginResult<()> {
     if (a.b, a.t) != (b.b, b.t) {

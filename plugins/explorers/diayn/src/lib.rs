@@ -15,9 +15,9 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, Var, D};
 use reverie_explorer_common::{
-    check_out, decode_state, encode_state, grad_reward, insert_orthogonal, insert_zeros, internal,
-    parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec, vjp_output, Seq,
-    TrainNet,
+    check_context_out, check_out, decode_state, encode_state, grad_reward, insert_orthogonal,
+    insert_zeros, internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec,
+    vjp_output, Seq, TrainNet,
 };
 use reverie_nn::layers::log_softmax;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -401,13 +401,7 @@ impl Explorer for Diayn {
 
     /// A uniformly random one-hot skill.
     fn sample_context(&mut self, out: &mut [f32]) -> PluginResult<()> {
-        if out.len() != self.skill_dim {
-            return Err(PluginError::invalid(format!(
-                "sample_context: the output has {} values, context_dim is {}",
-                out.len(),
-                self.skill_dim
-            )));
-        }
+        check_context_out(out, self.skill_dim, "sample_context")?;
         let z = self.rng.below(self.skill_dim as u64) as usize;
         out.fill(0.0);
         out[z] = 1.0;
@@ -417,13 +411,7 @@ impl Explorer for Diayn {
     /// The one-hot skill of [`choose_skill`] for the replayed steps.
     fn regress_context(&mut self, inputs: &Inputs<'_>, out: &mut [f32]) -> PluginResult<()> {
         let r = regress_inputs(inputs, self.feat_dim, self.skill_dim)?;
-        if out.len() != self.skill_dim {
-            return Err(PluginError::invalid(format!(
-                "regress_context: the output has {} values, context_dim is {}",
-                out.len(),
-                self.skill_dim
-            )));
-        }
+        check_context_out(out, self.skill_dim, "regress_context")?;
         let z = choose_skill(r.reward, r.log_lik, self.skill_dim);
         out.fill(0.0);
         out[z] = 1.0;
