@@ -14,7 +14,7 @@ use reverie::train::obs::obs_tensor;
 use reverie::train::Config;
 use reverie::{Agent, AgentErrorKind, AgentOptions, AgentState, Observation};
 use reverie_nn::Rng;
-use reverie_tests::{build_dir, pretrain_snapshot, train_tiny, workspace};
+use reverie_tests::{build_dir, skill_agent, train_tiny, workspace};
 
 /// One tiny checkpoint per preset for the whole test binary.
 fn checkpoint(preset: &'static str) -> PathBuf {
@@ -88,7 +88,7 @@ fn drive(
 }
 
 /// The learner's own evaluation steps on `file`'s weights and the agent's random stream (seed
-/// 11), conditioned on `skill` if given.
+/// 11), on the host engine, conditioned on `skill` if given.
 fn learner_actions(file: &Path, steps: usize, skill: Option<&[f32]>) -> Vec<Vec<f32>> {
     let loaded = reverie::checkpoint::load(file).unwrap();
     let cfg: Config = serde_json::from_str(loaded.meta("config").unwrap()).unwrap();
@@ -97,10 +97,10 @@ fn learner_actions(file: &Path, steps: usize, skill: Option<&[f32]>) -> Vec<Vec<
     let mut learner = Dreamer::new(&cfg.agent, &space, 2, &mut rng, &Device::Cpu).unwrap();
     learner.load_parameters(&loaded.tensors).unwrap();
     let mut noise = rng.fork();
-    let mut st = learner.initial_act_state().unwrap();
     if let Some(s) = skill {
-        learner.set_act_context(&mut st, s).unwrap();
+        learner.set_host_context(s).unwrap();
     }
+    let mut st = learner.initial_act_state().unwrap();
     drive(file, steps, |o, first| {
         let t = obs_tensor(o, &space, &Device::Cpu).unwrap();
         learner.act(&t, first, &mut st, false, &mut noise).unwrap()
@@ -290,44 +290,10 @@ fn the_budget_bounds_planning_time() {
 type Tensors = Vec<(String, Tensor)>;
 type Metadata = std::collections::HashMap<String, String>;
 
-/// Runs the `reverie` binary with the shared fast settings, quietly.
-fn reverie(args: &[&str]) {
-    let out = std::process::Command::new(build_dir().join("reverie"))
-        .args(args)
-        .args(reverie_tests::SMALL)
-        .arg("--quiet")
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 #[test]
 fn a_fine_tuned_skill_agent_acts_with_the_skill_it_chose() {
-    // DIAYN pre-trained on the point mass (snapshot at 600 frames), then fine-tuned, which
-    // chooses a skill at frame 450.
     let root = tempfile::tempdir().unwrap();
-    let ft = root.path().join("ft");
-    let snap = pretrain_snapshot(
-        &root.path().join("pre"),
-        "diayn",
-        "skill_dim = 4\\nhidden = 32",
-    );
-    reverie(&[
-        "finetune",
-        "--from",
-        snap.to_str().unwrap(),
-        "--frames",
-        "1200",
-        "--run",
-        ft.to_str().unwrap(),
-        "--set",
-        "finetune.skill_regress_states=64",
-    ]);
+    let (snap, file) = skill_agent(root.path());
     // The pre-trained snapshot has no skill for a task yet.
     let (k, m) = open_err(&snap, options("actor"));
     assert!(
@@ -335,11 +301,6 @@ fn a_fine_tuned_skill_agent_acts_with_the_skill_it_chose() {
         "{m}"
     );
 
-    let latest = std::fs::read_to_string(ft.join("ckpt/LATEST")).unwrap();
-    let file = ft
-        .join("ckpt")
-        .join(latest.trim())
-        .join("agent.safetensors");
     let md = reverie::checkpoint::read_metadata(&file).unwrap();
     let skill: Vec<f32> = serde_json::from_str(&md["skill"]).unwrap();
     let mut agent = Agent::open(&file, options("actor")).unwrap();

@@ -2,7 +2,7 @@
 //! host engines and grows the model calls' buffers): a counting global allocator around
 //! `Agent::step`, for the actor on states and on pixels (whose convolutions run on
 //! `sgemm_unpacked`, which packs into the stack), and for the Dyna-MPC and MPPI plugins, whose
-//! model calls run on `kernels::imagine`. It counts the host's allocations (a Rust plugin
+//! model calls run on `kernels::imagine`; and for a fine-tuned skill agent. It counts the host's allocations (a Rust plugin
 //! library has its own allocator; the planners' CEM core allocates only at creation and in
 //! `save`). Its own test binary, since the allocator counts the whole process.
 
@@ -10,7 +10,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use reverie::{Agent, AgentOptions, Observation};
-use reverie_tests::{build_dir, train_tiny};
+use reverie_tests::{build_dir, skill_agent, train_tiny};
 
 struct Counting;
 
@@ -95,13 +95,24 @@ fn steps_allocate_nothing_after_the_first() {
         .build_global()
         .unwrap();
     let dir = tempfile::tempdir().unwrap();
-    for preset in ["tiny", "tiny-pixels"] {
-        let file = train_tiny(&dir.path().join(preset), preset);
-        for (planner, steps) in [("actor", 200), ("dyna_mpc", 20), ("mppi", 6)] {
+    // A fine-tuned skill agent too (its skill folded into the host engines' weights), with the
+    // actor and Dyna-MPC, the planner it is fine-tuned with.
+    let skill = skill_agent(&dir.path().join("skill")).1;
+    let all: &[(&str, usize)] = &[("actor", 200), ("dyna_mpc", 20), ("mppi", 6)];
+    for (name, file, planners) in [
+        ("tiny", train_tiny(&dir.path().join("tiny"), "tiny"), all),
+        (
+            "tiny-pixels",
+            train_tiny(&dir.path().join("tiny-pixels"), "tiny-pixels"),
+            all,
+        ),
+        ("a DIAYN agent", skill, &all[..2]),
+    ] {
+        for &(planner, steps) in planners {
             assert_eq!(
                 allocations_in_steps(&file, planner, steps, 0),
                 0,
-                "heap allocations in {steps} steps with {planner} at {preset}"
+                "heap allocations in {steps} steps with {planner} at {name}"
             );
         }
     }

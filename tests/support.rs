@@ -153,6 +153,35 @@ pub fn pretrain_snapshot(run: &Path, explorer: &str, config: &str) -> PathBuf {
     snaps[0].clone()
 }
 
+/// A DIAYN agent (4 skills) pre-trained on the point mass into `root/pre` ([`pretrain_snapshot`])
+/// and fine-tuned from its snapshot for 1200 frames into `root/ft`, which chooses its skill at
+/// frame 450. Returns (the snapshot's folder, the fine-tuned agent file).
+pub fn skill_agent(root: &Path) -> (PathBuf, PathBuf) {
+    let snap = pretrain_snapshot(&root.join("pre"), "diayn", "skill_dim = 4\\nhidden = 32");
+    let ft = root.join("ft");
+    let out = Command::new(build_dir().join("reverie"))
+        .args(["finetune", "--quiet", "--from"])
+        .arg(&snap)
+        .args(["--frames", "1200", "--run"])
+        .arg(&ft)
+        .args(["--set", "finetune.skill_regress_states=64"])
+        .args(SMALL)
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .expect("run reverie");
+    assert!(
+        out.status.success(),
+        "reverie finetune failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let latest = std::fs::read_to_string(ft.join("ckpt/LATEST")).expect("ckpt/LATEST");
+    let file = ft
+        .join("ckpt")
+        .join(latest.trim())
+        .join("agent.safetensors");
+    (snap, file)
+}
+
 /// The last line of `examples/c/host.c`'s output (`episodes N return_mean R step_ms_p50 X
 /// step_ms_p99 Y`) as key → value.
 pub fn host_summary(stdout: &str) -> std::collections::HashMap<String, f64> {

@@ -336,6 +336,12 @@ impl Agent {
         dreamer
             .load_parameters(&loaded.tensors)
             .map_err(|e| ck(format!("{name}: {e}")))?;
+        if let Some(s) = &skill {
+            // The host engines run the actor and critic with the skill folded into their weights.
+            dreamer
+                .set_host_context(s)
+                .map_err(|e| ck(format!("{name}: {e}")))?;
+        }
 
         let from_checkpoint = options.planner.is_none();
         let finetune = cfg.finetune.clone().unwrap_or_default();
@@ -375,18 +381,17 @@ impl Agent {
                     })?;
                 Some(p)
             };
-            // The host engine takes no skill: a skill agent acts on the candle path.
-            let mut act = if kernels::enabled() && skill.is_none() {
+            let act = if kernels::enabled() {
                 dreamer.initial_act_state_host()
             } else {
-                dreamer.initial_act_state_candle()
+                dreamer.initial_act_state_candle().and_then(|mut act| {
+                    if let Some(s) = &skill {
+                        dreamer.set_act_context(&mut act, s)?;
+                    }
+                    Ok(act)
+                })
             }
             .map_err(|e| ck(format!("{name}: {e}")))?;
-            if let Some(s) = &skill {
-                dreamer
-                    .set_act_context(&mut act, s)
-                    .map_err(|e| ck(format!("{name}: {e}")))?;
-            }
             slots.push(Slot {
                 act,
                 first: true,

@@ -237,6 +237,43 @@ impl Imagined {
     }
 }
 
+/// `mlp` (an actor's or critic's, input features ⊕ context) for one fixed context `c` (1, K):
+/// the context columns of its first layer are folded into that layer's bias, so it takes the
+/// features alone, and with `successor_features` its output ψ (K) becomes the value ψ·c (one
+/// output). The host engines run a served skill agent's heads this way.
+pub fn fold_context(mlp: &Mlp, c: &Tensor, successor_features: bool) -> Result<Mlp> {
+    let k = c.dim(1)?;
+    let fold_input = |l: &Linear| -> Result<Linear> {
+        let inp = l.in_dim() - k;
+        let cw = c.matmul(&l.w.narrow(0, inp, k)?)?.squeeze(0)?;
+        Ok(Linear {
+            w: l.w.narrow(0, 0, inp)?.contiguous()?,
+            b: Some(match &l.b {
+                Some(b) => (b + cw)?,
+                None => cw,
+            }),
+        })
+    };
+    let mut m = mlp.clone();
+    match (m.layers.first_mut(), m.out.as_mut()) {
+        (Some(l), _) => *l = fold_input(l)?,
+        (None, Some(o)) => *o = fold_input(o)?,
+        (None, None) => {}
+    }
+    if let (true, Some(o)) = (successor_features, m.out.as_mut()) {
+        let ct = c.t()?;
+        let b = match &o.b {
+            Some(b) => Some(b.unsqueeze(0)?.matmul(&ct)?.reshape(1)?),
+            None => None,
+        };
+        *o = Linear {
+            w: o.w.matmul(&ct)?,
+            b,
+        };
+    }
+    Ok(m)
+}
+
 /// A critic's value on (stoch, deter ⊕ context) inputs (.., N, ·): its single output, or with
 /// successor features (as many outputs as the context) ψ·context.
 fn value(critic: &Mlp, stoch: &Tensor, rest: &Tensor, context: &Option<Tensor>) -> Result<Tensor> {
@@ -380,4 +417,64 @@ pub fn ac_losses(
         reward_raw_mean: 0.0,
     };
     Ok((actor_loss, critic_loss, info))
+}
+
+#[cfg(test)]
+mod fold_tests {
+    use super::*;
+    use candle_core::Device;
+    use reverie_nn::{ParamStore, Rng};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn a_folded_context_computes_what_the_concatenated_input_does() {
+        let (f, k, n) = (12, 5, 7);
+        let dev = Device::Cpu;
+        let mut store = ParamStore::new();
+        let mut rng = Rng::new(3);
+        let (actor, critic, bare) = {
+            let mut vb = Vb::trainable(&mut store, &mut rng, &dev);
+            let actor = Mlp::new(&mut vb.pp("a"), f + k, 16, 2, None).unwrap();
+            let critic = Mlp::new(&mut vb.pp("c"), f + k, 16, 2, Some(k)).unwrap();
+            let bare = Mlp::new(&mut vb.pp("b"), f + k, 16, 0, Some(k)).unwrap();
+            (actor, critic, bare)
+        };
+        let x = rng.normal_tensor((n, f), &dev).unwrap();
+        let c = rng.normal_tensor((1, k), &dev).unwrap();
+        let xc = Tensor::cat(&[&x, &c.broadcast_as((n, k)).unwrap()], 1).unwrap();
+        // The actor's hidden features; a critic's ψ·c (successor features) and its ψ.
+        let d = max_diff(
+            &actor.hidden(&xc).unwrap(),
+            &fold_context(&actor, &c, false).unwrap().hidden(&x).unwrap(),
+        );
+        assert!(d < 1e-5, "actor: {d}");
+        for m in [&critic, &bare] {
+            let value = m
+                .forward(&xc)
+                .unwrap()
+                .broadcast_mul(&c)
+                .unwrap()
+                .sum(1)
+                .unwrap();
+            let folded = fold_context(m, &c, true).unwrap().forward(&x).unwrap();
+            assert_eq!(folded.dims(), &[n, 1]);
+            let d = max_diff(&value, &folded.squeeze(1).unwrap());
+            assert!(d < 1e-4, "successor features: {d}");
+            let psi = fold_context(m, &c, false).unwrap().forward(&x).unwrap();
+            let d = max_diff(&m.forward(&xc).unwrap(), &psi);
+            assert!(d < 1e-5, "psi: {d}");
+        }
+    }
 }

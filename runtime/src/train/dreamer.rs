@@ -10,7 +10,9 @@ use reverie_nn::norm::StreamNorm;
 use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
 use serde::{Deserialize, Serialize};
 
-use crate::behavior::{ac_losses, imagine, reward_grad, AcLosses, Actor, BehaviorConfig, Imagined};
+use crate::behavior::{
+    ac_losses, fold_context, imagine, reward_grad, AcLosses, Actor, BehaviorConfig, Imagined,
+};
 use crate::model::{Batch, Encoder, ModelConfig, ObsSpace, State, WmOutputs, WorldModel};
 
 /// An imagined reward from outside the learner's graph (an explorer plugin), in place of the
@@ -160,6 +162,9 @@ pub struct Dreamer {
     /// The host kernels of a planner's model calls, and whether the weights changed since.
     imagine_net: Option<ImagineNet>,
     imagine_net_stale: bool,
+    /// (1, K): a fixed context the host engines run the actor and critic with (a served skill
+    /// agent's skill), folded into their weights ([`fold_context`]).
+    host_context: Option<Tensor>,
 }
 
 impl Dreamer {
@@ -250,6 +255,7 @@ impl Dreamer {
             act_net_stale: false,
             imagine_net: None,
             imagine_net_stale: false,
+            host_context: None,
         })
     }
 
@@ -488,9 +494,41 @@ impl Dreamer {
         self.imagine_net_stale = true;
     }
 
-    /// The state before the first `act`: the host engine's unless `REVERIE_KERNELS=0`.
+    /// Runs the host engines' actor and critic with the fixed `context` from now on (a served
+    /// skill agent's skill; training conditions on contexts through the candle path instead).
+    pub fn set_host_context(&mut self, context: &[f32]) -> Result<()> {
+        let k = self.cfg.behavior.context_dim;
+        if context.len() != k {
+            return Err(candle_core::Error::Msg(format!(
+                "a context of {} values for heads taking {k}",
+                context.len()
+            )));
+        }
+        self.host_context = Some(Tensor::from_slice(context, (1, k), &self.dev)?);
+        self.weights_changed();
+        Ok(())
+    }
+
+    /// The actor the host engines run: the frozen one, with the host context folded in.
+    fn host_actor(&self) -> Result<Actor> {
+        let a = &self.actor_frozen;
+        let mlp = match &self.host_context {
+            Some(c) => fold_context(&a.mlp, c, false)?,
+            None => a.mlp.clone(),
+        };
+        Ok(Actor {
+            mlp,
+            mean: a.mean.clone(),
+            std: a.std.clone(),
+            min_std: a.min_std,
+        })
+    }
+
+    /// The state before the first `act`: the host engine's unless `REVERIE_KERNELS=0` (or the
+    /// heads take a context that is not fixed).
     pub fn initial_act_state(&mut self) -> Result<ActState> {
-        if kernels::enabled() && self.cfg.behavior.context_dim == 0 {
+        let fixed = self.cfg.behavior.context_dim == 0 || self.host_context.is_some();
+        if kernels::enabled() && fixed {
             self.initial_act_state_host()
         } else {
             self.initial_act_state_candle()
@@ -531,43 +569,53 @@ impl Dreamer {
 
     /// The host engine with the current weights.
     fn act_net(&mut self) -> Result<&mut ActNet> {
-        let layers = act_layers(&self.wm_frozen, &self.actor_frozen);
-        match &mut self.act_net {
-            Some(net) if self.act_net_stale => net.copy_weights(&layers)?,
-            Some(_) => {}
-            None => self.act_net = Some(ActNet::new(&layers)?),
+        // The weights are copied (and the host context folded) only when they changed.
+        if self.act_net.is_none() || self.act_net_stale {
+            let actor = self.host_actor()?;
+            let layers = act_layers(&self.wm_frozen, &actor);
+            match &mut self.act_net {
+                Some(net) => net.copy_weights(&layers)?,
+                None => self.act_net = Some(ActNet::new(&layers)?),
+            }
+            self.act_net_stale = false;
         }
-        self.act_net_stale = false;
         Ok(self.act_net.as_mut().expect("built above"))
     }
 
     /// The host kernels of a planner's model calls with the current weights: the frozen prior,
     /// reward head and actor, and the slow critic.
     pub fn imagine_net(&mut self) -> Result<&mut ImagineNet> {
-        let (r, actor) = (&self.wm_frozen.rssm, &self.actor_frozen);
-        let (groups, classes) = (r.cfg.stoch, r.cfg.discrete);
-        match &mut self.imagine_net {
-            Some(net) if self.imagine_net_stale => {
-                net.prior
-                    .copy_from(&r.img_in, &r.cell, &r.img_out, &r.img_dist)?;
-                net.reward.copy_from(&self.wm_frozen.reward)?;
-                net.critic.copy_from(&self.slow_critic)?;
-                let min_std = actor.min_std as f32;
-                net.actor
-                    .copy_from(&actor.mlp, &actor.mean, &actor.std, min_std)?;
+        if self.imagine_net.is_none() || self.imagine_net_stale {
+            let actor = &self.host_actor()?;
+            let critic = &match &self.host_context {
+                Some(c) => {
+                    fold_context(&self.slow_critic, c, self.cfg.behavior.successor_features)?
+                }
+                None => self.slow_critic.clone(),
+            };
+            let r = &self.wm_frozen.rssm;
+            let min_std = actor.min_std as f32;
+            match &mut self.imagine_net {
+                Some(net) => {
+                    net.prior
+                        .copy_from(&r.img_in, &r.cell, &r.img_out, &r.img_dist)?;
+                    net.reward.copy_from(&self.wm_frozen.reward)?;
+                    net.critic.copy_from(critic)?;
+                    net.actor
+                        .copy_from(&actor.mlp, &actor.mean, &actor.std, min_std)?;
+                }
+                None => {
+                    let (groups, classes) = (r.cfg.stoch, r.cfg.discrete);
+                    let prior =
+                        ImagNet::new(&r.img_in, &r.cell, &r.img_out, &r.img_dist, groups, classes)?;
+                    let actor = ActorNet::new(&actor.mlp, &actor.mean, &actor.std, min_std)?;
+                    let reward = MlpNet::new(&self.wm_frozen.reward)?;
+                    let critic = MlpNet::new(critic)?;
+                    self.imagine_net = Some(ImagineNet::new(prior, reward, critic, actor));
+                }
             }
-            Some(_) => {}
-            None => {
-                let prior =
-                    ImagNet::new(&r.img_in, &r.cell, &r.img_out, &r.img_dist, groups, classes)?;
-                let actor =
-                    ActorNet::new(&actor.mlp, &actor.mean, &actor.std, actor.min_std as f32)?;
-                let reward = MlpNet::new(&self.wm_frozen.reward)?;
-                let critic = MlpNet::new(&self.slow_critic)?;
-                self.imagine_net = Some(ImagineNet::new(prior, reward, critic, actor));
-            }
+            self.imagine_net_stale = false;
         }
-        self.imagine_net_stale = false;
         Ok(self.imagine_net.as_mut().expect("built above"))
     }
 
