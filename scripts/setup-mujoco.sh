@@ -3,6 +3,9 @@
 #   third_party/mujoco-3.17.0/{lib,include}  libmujoco 3.17.0 from PyPI's mujoco==3.17.0 wheel (sha256 checked)
 #   assets/dmc/{suite,third_party/kinova}     DeepMind Control Suite model files from dm-control==1.0.50
 #   Debian Mesa packages for headless EGL rendering (libegl1, libgl1-mesa-dri)
+#   assets/dmc/jaco/                          URLB's Jaco reach scene as one static MJCF + meshes,
+#                                             exported by scripts/export_jaco.py with dm_control
+#                                             1.0.50 in .venv-dmc (mujoco==3.17.0, dm-control==1.0.50)
 # Set REVERIE_SKIP_APT=1 to skip the Debian step (e.g. a machine without root).
 # The wheels are read with Python's zipfile, so only python3 + pip are needed.
 set -euo pipefail
@@ -108,4 +111,22 @@ elif dpkg-query -W -f='${Status}\n' $pkgs 2>/dev/null | grep -qv 'install ok ins
   DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends $pkgs
 else
   echo "setup-mujoco: $pkgs already installed"
+fi
+
+# --- 4. The Jaco scene (after the Mesa packages: dm_control loads its GL backend) ----------------
+# dm_control composes it in Python (arena + arm + hand + brick, names prefixed per entity), so it
+# is built once with dm_control itself and exported; the plugin loads the XML (urlb-tasks.md §5.8).
+venv=.venv-dmc
+if [ -f assets/dmc/jaco/jaco_reach.xml ]; then
+  echo "setup-mujoco: Jaco scene already present"
+else
+  if ! "$venv/bin/python" -c "import dm_control, mujoco" 2>/dev/null; then
+    echo "setup-mujoco: creating $venv with mujoco==$MJ_VERSION dm-control==$DMC_VERSION"
+    python3 -m venv "$venv"
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
+      "mujoco==$MJ_VERSION" "dm-control==$DMC_VERSION" pillow
+  fi
+  rm -rf assets/dmc/jaco.tmp
+  MUJOCO_GL=${MUJOCO_GL:-egl} "$venv/bin/python" scripts/export_jaco.py assets/dmc/jaco.tmp
+  mv assets/dmc/jaco.tmp assets/dmc/jaco
 fi

@@ -37,7 +37,7 @@ impl Env for DmcPlugin {
         id: c"org.reverie.env.dmc",
         version: c"0.1.0",
         name: c"dmc",
-        description: c"URLB walker_{stand,walk,run,flip} and quadruped_{stand,walk,run,jump} on MuJoCo 3.17 (dm_control 1.0.50 semantics), headless pixels",
+        description: c"URLB walker_{stand,walk,run,flip}, quadruped_{stand,walk,run,jump} and jaco_reach_{top_left,top_right,bottom_left,bottom_right} on MuJoCo 3.17 (dm_control 1.0.50 semantics), headless pixels",
         inputs: &[],
         extra_flags: 0,
     };

@@ -26,7 +26,8 @@ pub enum RenderMode {
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DmcConfig {
-    /// One of `walker_{stand,walk,run,flip}`, `quadruped_{stand,walk,run,jump}`.
+    /// One of `walker_{stand,walk,run,flip}`, `quadruped_{stand,walk,run,jump}`,
+    /// `jaco_reach_{top_left,top_right,bottom_left,bottom_right}`.
     pub task: String,
     /// Seed of the episode-start draws, as dm_control's `task_kwargs={"random": seed}`
     /// (NumPy's legacy RandomState, so the same seed gives dm_control's initial states).
@@ -36,9 +37,9 @@ pub struct DmcConfig {
     /// Width/height for non-square frames (override `image_size`).
     pub image_width: Option<u32>,
     pub image_height: Option<u32>,
-    /// Also emit the flat state vector (walker 24, quadruped 78 floats).
+    /// Also emit the flat state vector (walker 24, quadruped 78, Jaco 55 floats).
     pub state: bool,
-    /// Fixed camera id; default 0 for walker, 2 for quadruped (URLB).
+    /// Fixed camera id; default 0 for walker, 2 for quadruped, 0 (`front_close`) for Jaco (URLB).
     pub camera: Option<u32>,
     /// Control steps per agent step; rewards are summed over them.
     pub action_repeat: u32,
@@ -106,9 +107,9 @@ impl DmcConfig {
 pub struct StepOutcome {
     /// Task reward summed over the action repeat (0 in reward-free mode).
     pub reward: f64,
-    /// Always 1: no URLB walker/quadruped task has terminal states.
+    /// Always 1: no URLB task has terminal states.
     pub discount: f64,
-    /// The time limit (1000 control steps) was reached.
+    /// The time limit (1000 control steps, Jaco 250) was reached.
     pub is_last: bool,
 }
 
@@ -119,7 +120,7 @@ pub struct ObsOut<'a> {
     pub state: Option<&'a mut [f32]>,
 }
 
-/// A URLB walker/quadruped env instance.
+/// A URLB env instance.
 pub struct DmcEnv {
     cfg: DmcConfig,
     task: Task,
@@ -252,7 +253,7 @@ impl DmcEnv {
     pub fn state_dim(&self) -> usize {
         self.state_buf.len()
     }
-    /// Agent steps per episode: ceil(1000 / action_repeat).
+    /// Agent steps per episode: ceil(control steps / action_repeat).
     pub fn max_agent_steps(&self) -> usize {
         let r = self.cfg.action_repeat as usize;
         self.task.domain().step_limit().div_ceil(r)

@@ -1,6 +1,7 @@
-//! MuJoCo side of the tasks: loading the DMC models (with quadruped's `make_model` edits),
-//! dm_control's legacy stepping, resets with actuation disabled, the seeded initial states, and
-//! the observation/reward read-outs (urlb-tasks.md §1–§4, mujoco.md §2).
+//! MuJoCo side of the tasks: loading the DMC models (with quadruped's `make_model` edits, and
+//! the exported Jaco scene), dm_control's legacy stepping, resets with actuation disabled, the
+//! seeded initial states, and the observation/reward read-outs (urlb-tasks.md §1–§5, mujoco.md
+//! §2). Jaco's own logic is in [`crate::jaco`].
 
 use std::path::Path;
 
@@ -8,6 +9,8 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::{MjtDisableBit, MjtJoint, MjtObjBase, MjtSensor};
 
 use crate::error::DmcError;
+use crate::jaco::{self, JacoLayout};
+use crate::libm::dot_norm;
 use crate::rng::RandomState;
 use crate::tasks::{self, Domain, QuadrupedReadout, Task, WalkerReadout};
 
@@ -33,6 +36,7 @@ enum Layout {
         force_torque: Vec<usize>,
         center_of_mass: usize,
     },
+    Jaco(Box<JacoLayout>),
 }
 
 /// Options that change the compiled model for rendering (never the physics).
@@ -67,10 +71,13 @@ fn model_err(what: &str, path: &Path, e: impl std::fmt::Display) -> DmcError {
     DmcError::Model(format!("{what} {}: {e}", path.display()))
 }
 
-/// Compiles `suite/<domain>.xml` from the DMC asset folder, with quadruped's `make_model` edits.
+/// Compiles `suite/<domain>.xml` from the DMC asset folder, with quadruped's `make_model` edits,
+/// or, for Jaco, the composed scene `jaco/jaco_reach.xml`.
 pub fn load_model(task: Task, assets: &Path) -> Result<MjModel, DmcError> {
-    let suite = assets.join("suite");
-    let file = suite.join(format!("{}.xml", task.domain().name()));
+    let file = match task.domain() {
+        Domain::Jaco => assets.join(jaco::SCENE),
+        d => assets.join("suite").join(format!("{}.xml", d.name())),
+    };
     if !file.is_file() {
         return Err(DmcError::MissingAssets(format!(
             "{} not found (asset folder {}); run scripts/setup-mujoco.sh or set `assets_dir`",
@@ -79,6 +86,7 @@ pub fn load_model(task: Task, assets: &Path) -> Result<MjModel, DmcError> {
         )));
     }
     match task.domain() {
+        Domain::Jaco => MjModel::from_xml(&file).map_err(|e| model_err("loading", &file, e)),
         Domain::Walker => MjModel::from_xml(&file).map_err(|e| model_err("loading", &file, e)),
         Domain::Quadruped => {
             let mut spec = MjSpec::from_xml(&file).map_err(|e| model_err("parsing", &file, e))?;
@@ -149,10 +157,11 @@ impl Physics {
 
     fn from_model(task: Task, model: MjModel) -> Result<Self, DmcError> {
         let m = &model;
-        let torso = id(m, MjtObjBase::mjOBJ_BODY, "torso")?;
+        let torso = || id(m, MjtObjBase::mjOBJ_BODY, "torso");
         let layout = match task.domain() {
+            Domain::Jaco => Layout::Jaco(Box::new(JacoLayout::new(m, task)?)),
             Domain::Walker => Layout::Walker {
-                torso,
+                torso: torso()?,
                 subtreelinvel: sensor_adr(m, "torso_subtreelinvel")?,
             },
             Domain::Quadruped => {
@@ -162,7 +171,7 @@ impl Physics {
                     .filter(|&j| jt[j] == MjtJoint::mjJNT_HINGE)
                     .collect();
                 Layout::Quadruped {
-                    torso,
+                    torso: torso()?,
                     root_qpos: m.jnt_qposadr()[root] as usize,
                     hinge_qpos: hinges
                         .iter()
@@ -226,6 +235,7 @@ impl Physics {
                     + 3 * imu.len()
                     + 3 * force_torque.len()
             }
+            Layout::Jaco(jaco) => jaco.state_dim(),
         }
     }
 
@@ -250,11 +260,7 @@ impl Physics {
     /// `mj_forward` with `mjDSBL_ACTUATION` set, restoring the flags afterwards
     /// (dm_control's `after_reset`).
     pub fn forward_without_actuation(&mut self) {
-        let opt = self.data.model_opt_mut();
-        let old = opt.disableflags;
-        opt.disableflags = old | MjtDisableBit::mjDSBL_ACTUATION as i32;
-        self.data.forward();
-        self.data.model_opt_mut().disableflags = old;
+        forward_without_actuation(&mut self.data);
     }
 
     /// dm_control's `Physics.reset()`: `mj_resetData`, then a forward with actuation disabled.
@@ -277,7 +283,7 @@ impl Physics {
         self.data.ctrl_mut().copy_from_slice(ctrl);
     }
 
-    /// `control.Environment.reset` for this task: inside a reset context, the task's
+    /// `control.Environment.reset` (or composer's) for this task: inside a reset context, the task's
     /// `initialize_episode` draws from `rng`; leaving it runs a forward without actuation.
     pub fn initialize_episode(&mut self, rng: &mut RandomState) -> Result<(), DmcError> {
         self.reset_data();
@@ -285,18 +291,13 @@ impl Physics {
             Layout::Walker { .. } => self.randomize_limited_and_rotational_joints(rng)?,
             Layout::Quadruped { root_qpos, .. } => {
                 let mut q = [rng.gauss(), rng.gauss(), rng.gauss(), rng.gauss()];
-                // np.linalg.norm -> OpenBLAS ddot, which on x86-64 with FMA accumulates
-                // x0² then fma(x_i, x_i, acc); checked equal to NumPy 2.4.6 on 20 000 draws.
-                let mut sq = q[0] * q[0];
-                for v in &q[1..] {
-                    sq = v.mul_add(*v, sq);
-                }
-                let norm = sq.sqrt();
+                let norm = dot_norm(&q);
                 for v in &mut q {
                     *v /= norm;
                 }
                 self.find_non_contacting_height(root_qpos, q)?;
             }
+            Layout::Jaco(jaco) => jaco.initialize_episode(&mut self.data, rng)?,
         }
         self.forward_without_actuation();
         Ok(())
@@ -461,6 +462,7 @@ impl Physics {
                     .iter()
                     .for_each(|&a| (0..3).for_each(|i| push(crate::libm::asinh(s[a + i]))));
             }
+            Layout::Jaco(jaco) => jaco.observation(d, out),
         }
     }
 
@@ -498,8 +500,18 @@ impl Physics {
                 };
                 tasks::quadruped_reward(self.task, &r)
             }
+            Layout::Jaco(ref jaco) => jaco.reward(&self.data),
         }
     }
+}
+
+/// `mj_forward` with `mjDSBL_ACTUATION` set, restoring the flags afterwards.
+pub(crate) fn forward_without_actuation(data: &mut MjData<Box<MjModel>>) {
+    let opt = data.model_opt_mut();
+    let old = opt.disableflags;
+    opt.disableflags = old | MjtDisableBit::mjDSBL_ACTUATION as i32;
+    data.forward();
+    data.model_opt_mut().disableflags = old;
 }
 
 /// Visual-only model edits. The offscreen buffer is always made the image size: DMC's 640×480

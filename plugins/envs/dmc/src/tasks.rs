@@ -1,4 +1,4 @@
-//! The eight URLB tasks: names, domains, timing and reward formulas (urlb-tasks.md §3–§4).
+//! The twelve URLB tasks: names, domains, timing and reward formulas (urlb-tasks.md §3–§5).
 //! Rewards are pure functions of a few physics read-outs, so they test without MuJoCo.
 
 use crate::tolerance::{tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
@@ -8,6 +8,8 @@ use crate::tolerance::{tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 pub enum Domain {
     Walker,
     Quadruped,
+    /// URLB's Jaco reach: the Kinova arm and hand, a Duplo brick as the target.
+    Jaco,
 }
 
 impl Domain {
@@ -16,12 +18,14 @@ impl Domain {
         match self {
             Domain::Walker => 10,   // 0.025 / 0.0025
             Domain::Quadruped => 4, // 0.02 / 0.005
+            Domain::Jaco => 20,     // 0.04 / 0.002
         }
     }
-    /// URLB's pixel camera: 0 (`side`) for walker, 2 (`y`) for quadruped.
+    /// URLB's pixel camera: 0 (`side`) for walker, 2 (`y`) for quadruped, 0 (`front_close`,
+    /// the scene's only camera) for Jaco.
     pub fn default_camera(self) -> usize {
         match self {
-            Domain::Walker => 0,
+            Domain::Walker | Domain::Jaco => 0,
             Domain::Quadruped => 2,
         }
     }
@@ -30,27 +34,36 @@ impl Domain {
         match self {
             Domain::Walker => 24,
             Domain::Quadruped => 78,
+            Domain::Jaco => 55,
         }
     }
     pub fn action_dim(self) -> usize {
         match self {
             Domain::Walker => 6,
             Domain::Quadruped => 12,
+            Domain::Jaco => 9,
         }
     }
-    /// Control steps per episode: time limit / control timestep (25 s / 0.025, 20 s / 0.02).
+    /// Control steps per episode: time limit / control timestep (25 s / 0.025, 20 s / 0.02,
+    /// 10 s / 0.04). Jaco's composer env ends when the time reaches 10 s, which the float sum of
+    /// 0.002-s substeps does at step 250, since dm_control resets the clock after the brick settles
+    /// (urlb-tasks.md §5.7; the 2021 code kept the settle time and ran 249).
     pub fn step_limit(self) -> usize {
-        1000
+        match self {
+            Domain::Walker | Domain::Quadruped => 1000,
+            Domain::Jaco => 250,
+        }
     }
     pub fn name(self) -> &'static str {
         match self {
             Domain::Walker => "walker",
             Domain::Quadruped => "quadruped",
+            Domain::Jaco => "jaco",
         }
     }
 }
 
-/// A URLB task on walker or quadruped.
+/// A URLB task.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Task {
     WalkerStand,
@@ -61,10 +74,14 @@ pub enum Task {
     QuadrupedWalk,
     QuadrupedRun,
     QuadrupedJump,
+    JacoReachTopLeft,
+    JacoReachTopRight,
+    JacoReachBottomLeft,
+    JacoReachBottomRight,
 }
 
 impl Task {
-    pub const ALL: [Task; 8] = [
+    pub const ALL: [Task; 12] = [
         Task::WalkerStand,
         Task::WalkerWalk,
         Task::WalkerRun,
@@ -73,6 +90,10 @@ impl Task {
         Task::QuadrupedWalk,
         Task::QuadrupedRun,
         Task::QuadrupedJump,
+        Task::JacoReachTopLeft,
+        Task::JacoReachTopRight,
+        Task::JacoReachBottomLeft,
+        Task::JacoReachBottomRight,
     ];
 
     pub fn name(self) -> &'static str {
@@ -85,6 +106,10 @@ impl Task {
             Task::QuadrupedWalk => "quadruped_walk",
             Task::QuadrupedRun => "quadruped_run",
             Task::QuadrupedJump => "quadruped_jump",
+            Task::JacoReachTopLeft => "jaco_reach_top_left",
+            Task::JacoReachTopRight => "jaco_reach_top_right",
+            Task::JacoReachBottomLeft => "jaco_reach_bottom_left",
+            Task::JacoReachBottomRight => "jaco_reach_bottom_right",
         }
     }
 
@@ -98,7 +123,14 @@ impl Task {
             Task::WalkerStand | Task::WalkerWalk | Task::WalkerRun | Task::WalkerFlip => {
                 Domain::Walker
             }
-            _ => Domain::Quadruped,
+            Task::QuadrupedStand
+            | Task::QuadrupedWalk
+            | Task::QuadrupedRun
+            | Task::QuadrupedJump => Domain::Quadruped,
+            Task::JacoReachTopLeft
+            | Task::JacoReachTopRight
+            | Task::JacoReachBottomLeft
+            | Task::JacoReachBottomRight => Domain::Jaco,
         }
     }
 
@@ -109,7 +141,25 @@ impl Task {
             _ => 10.0,
         }
     }
+
+    /// Where a Jaco task places the brick (its frame origin, the bottom centre): URLB's target
+    /// boxes are single points (x = ±0.09, y = ±0.09; "top" is +y, "left" is −x) at z 0.001,
+    /// the height that keeps the brick off the ground before it settles.
+    pub fn jaco_target(self) -> Option<[f64; 3]> {
+        let (x, y) = match self {
+            Task::JacoReachTopLeft => (-0.09, 0.09),
+            Task::JacoReachTopRight => (0.09, 0.09),
+            Task::JacoReachBottomLeft => (-0.09, -0.09),
+            Task::JacoReachBottomRight => (0.09, -0.09),
+            _ => return None,
+        };
+        Some([x, y, JACO_PROP_Z_OFFSET])
+    }
 }
+
+const JACO_PROP_Z_OFFSET: f64 = 0.001;
+/// Within this distance of the target the Jaco reward is 1 (`_TARGET_RADIUS`).
+pub const JACO_TARGET_RADIUS: f64 = 0.05;
 
 const STAND_HEIGHT: f64 = 1.2;
 const WALK_SPEED: f64 = 1.0;
@@ -228,6 +278,17 @@ pub fn quadruped_reward(task: Task, r: &QuadrupedReadout) -> f64 {
     }
 }
 
+/// Jaco reach: 1 within 5 cm of the brick, then a Gaussian tail that is 0.1 at 10 cm.
+pub fn jaco_reward(distance: f64) -> f64 {
+    tol(
+        distance,
+        (0.0, JACO_TARGET_RADIUS),
+        JACO_TARGET_RADIUS,
+        Sigmoid::Gaussian,
+        DEFAULT_VALUE_AT_MARGIN,
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -240,6 +301,27 @@ mod tests {
         }
         assert_eq!(Task::from_name("walker_dance"), None);
         assert_eq!(Task::from_name("cheetah_run"), None);
+        assert_eq!(Task::from_name("jaco_reach_middle"), None);
+        for t in Task::ALL {
+            assert_eq!(
+                t.jaco_target().is_some(),
+                t.domain() == Domain::Jaco,
+                "{t:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn jaco_reward_values() {
+        assert_eq!(jaco_reward(0.0), 1.0);
+        assert_eq!(jaco_reward(0.05), 1.0);
+        // urlb-tasks.md §10: 0.1 at distance 0.10.
+        assert!((jaco_reward(0.10) - 0.1).abs() < 1e-15);
+        assert!(jaco_reward(0.2) < 1e-8);
+        assert_eq!(
+            Task::JacoReachBottomRight.jaco_target(),
+            Some([0.09, -0.09, 0.001])
+        );
     }
 
     #[test]

@@ -27,7 +27,11 @@ fn initial_states(task: Task, seed: u64, n: usize) -> Vec<Vec<f64>> {
 
 #[test]
 fn seeded_resets_are_reproducible_and_vary() {
-    for task in [Task::WalkerWalk, Task::QuadrupedJump] {
+    for task in [
+        Task::WalkerWalk,
+        Task::QuadrupedJump,
+        Task::JacoReachTopRight,
+    ] {
         let a = initial_states(task, 11, 4);
         assert_eq!(a, initial_states(task, 11, 4), "{task:?}: same seed");
         assert_ne!(a, initial_states(task, 12, 4), "{task:?}: other seed");
@@ -102,6 +106,77 @@ fn time_limit_with_uneven_action_repeat() {
     assert_eq!(n, 334);
     assert_eq!(env.control_steps(), Some(1000));
     assert!(env.step(&[0.0; 6], ObsOut::default()).is_err());
+}
+
+#[test]
+fn jaco_episodes_start_settled_and_last_250_control_steps() {
+    for (k, task) in [
+        Task::JacoReachTopLeft,
+        Task::JacoReachTopRight,
+        Task::JacoReachBottomLeft,
+        Task::JacoReachBottomRight,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let mut env = state_env(task, 30 + k as u64, 2);
+        assert_eq!((env.action_dim(), env.state_dim()), (9, 55));
+        assert_eq!(env.max_agent_steps(), 125);
+        let mut s = vec![0f32; 55];
+        for _episode in 0..2 {
+            env.reset(ObsOut {
+                pixels: None,
+                state: Some(&mut s),
+            })
+            .unwrap();
+            let d = env.physics().data();
+            assert_eq!(d.time(), 0.0, "{task:?}: the settle time is put back");
+            // Layout: arm sin/cos 0..12, torques 12..18, velocities 18..24; fingers 24..27 and
+            // 27..30; pinch site 30..33 and 33..42; brick velocities 42..48, quat 48..52, pos 52..55.
+            // The pinch site starts in the spawn box, pointing down (its z axis along -z world).
+            let (p, r) = (&s[30..33], &s[33..42]);
+            assert!(p[0].abs() <= 0.1 && p[1].abs() <= 0.1 && (0.2..=0.4).contains(&p[2]));
+            assert!(
+                (r[8] + 1.0).abs() < 1e-6,
+                "{task:?}: pinch z axis {:?}",
+                &r[6..9]
+            );
+            // The three fingers share one grasp within their range [0.15, 1.35].
+            assert!(s[24] == s[25] && s[25] == s[26] && (0.15..=1.35).contains(&s[24]));
+            // The brick rests at the task's target, settled, upright with some yaw.
+            let target = task.jaco_target().unwrap();
+            let (v, q, pos) = (&s[42..48], &s[48..52], &s[52..55]);
+            assert!(
+                v.iter().all(|x| x.abs() < 1e-2),
+                "{task:?}: brick moving {v:?}"
+            );
+            assert!(
+                (q[1].abs() + q[2].abs()) < 1e-6,
+                "{task:?}: brick tilted {q:?}"
+            );
+            assert!((pos[0] as f64 - target[0]).abs() < 1e-6);
+            assert!((pos[1] as f64 - target[1]).abs() < 1e-6);
+            assert!(
+                pos[2] > 0.0 && pos[2] < 0.02,
+                "{task:?}: brick centre at z {}",
+                pos[2]
+            );
+            let mut n = 0;
+            loop {
+                let out = env.step(&[0.0; 9], ObsOut::default()).unwrap();
+                n += 1;
+                assert!(
+                    (0.0..=2.0).contains(&out.reward),
+                    "two control steps of at most 1"
+                );
+                if out.is_last {
+                    break;
+                }
+            }
+            assert_eq!((n, env.control_steps()), (125, Some(250)), "{task:?}");
+            assert!(env.step(&[0.0; 9], ObsOut::default()).is_err());
+        }
+    }
 }
 
 #[test]
@@ -225,7 +300,11 @@ fn fast_render_is_a_different_but_similar_picture() {
 
 #[test]
 fn save_and_load_continue_bitwise() {
-    for task in [Task::WalkerFlip, Task::QuadrupedRun] {
+    for task in [
+        Task::WalkerFlip,
+        Task::QuadrupedRun,
+        Task::JacoReachBottomLeft,
+    ] {
         let actions: Vec<Vec<f32>> = (0..30)
             .map(|t| {
                 (0..task.domain().action_dim())

@@ -11,12 +11,51 @@
 //!   the worst observation/reward difference is 2.2e-16 relative, from NumPy's SIMD `arcsinh`/
 //!   `exp` on AVX-512 versus glibc's;
 //! - frames (64×64, default look): mean |Δ| < 1 and PSNR > 35 dB; measured byte-identical.
+//!
+//! Jaco differs in one way: its episode start solves inverse kinematics (NumPy's LAPACK `solve`
+//! and `lstsq` there, a 6×6 LU and Jacobi eigen-solve here), so its seeded initial states are
+//! compared within `JACO_INIT_TOL` instead of bitwise, and its replay starts from the plugin's
+//! own seeded reset (which also leaves MuJoCo's solver warm start as dm_control's does).
 
 mod common;
 
-use reverie_env_dmc::{DmcConfig, DmcEnv, ObsOut, Task};
+use reverie_env_dmc::{DmcConfig, DmcEnv, Domain, ObsOut, Task};
 
 const TOL: f64 = 1e-9;
+/// Jaco's seeded initial qpos and qvel (absolute), and its observations and rewards along the
+/// replay (relative, as `TOL`). Looser than walker's and quadruped's because NumPy's 1-D `dot`
+/// rounds differently per CPU: FMA-accumulated on the AVX-512 machine that recorded the other
+/// fixtures (what `libm::dot_norm` follows), a plain sequential sum on the AVX2 machine that
+/// recorded Jaco's (0 of 5,000 random 4-vectors differ from it there). The brick's yaw quaternion
+/// is normalised by that norm; one ulp of tilt grows into ~1e-8 m/s of brick velocity while it
+/// settles (bottom_right, episode 0). The other 11 Jaco episodes agree to ~1e-15.
+const JACO_QPOS_TOL: f64 = 1e-9;
+const JACO_QVEL_TOL: f64 = 1e-7;
+const JACO_TOL: f64 = 1e-6;
+
+/// The observation and reward tolerance of a task.
+fn tol(task: Task) -> f64 {
+    if is_jaco(task) {
+        JACO_TOL
+    } else {
+        TOL
+    }
+}
+
+fn is_jaco(task: Task) -> bool {
+    task.domain() == Domain::Jaco
+}
+
+/// Starts the fixture's replay: from dm_control's recorded first state, or for Jaco from the
+/// seed (the recorded state is the seed's first episode either way).
+fn start(env: &mut DmcEnv, task: Task, fx: &common::Fixture, obs: ObsOut<'_>) {
+    if is_jaco(task) {
+        env.reset(obs).unwrap();
+    } else {
+        env.reset_to_state(&fx.init.qpos, &fx.init.qvel, obs)
+            .unwrap();
+    }
+}
 
 fn state_env(task: &str, seed: u64) -> DmcEnv {
     DmcEnv::new(DmcConfig {
@@ -37,22 +76,50 @@ fn seeded_resets_equal_dm_control() {
         for (ep, want) in fx.seeded_inits.iter().enumerate() {
             env.reset(ObsOut::default()).unwrap();
             let d = env.physics().data();
-            assert_eq!(
-                d.qpos(),
-                &want.qpos[..],
-                "{} episode {ep}: qpos",
-                task.name()
-            );
-            assert_eq!(
-                d.qvel(),
-                &want.qvel[..],
-                "{} episode {ep}: qvel",
-                task.name()
-            );
+            if is_jaco(task) {
+                let (eq, ev) = (
+                    common::max_abs_err(d.qpos(), &want.qpos),
+                    common::max_abs_err(d.qvel(), &want.qvel),
+                );
+                eprintln!(
+                    "{} episode {ep}: qpos off by {eq:e}, qvel by {ev:e}",
+                    task.name()
+                );
+                assert!(
+                    eq <= JACO_QPOS_TOL && ev <= JACO_QVEL_TOL,
+                    "{} episode {ep}: qpos {:?} vs dm_control {:?}",
+                    task.name(),
+                    d.qpos(),
+                    want.qpos
+                );
+                assert_eq!(
+                    d.time(),
+                    0.0,
+                    "{}: the settle time is put back",
+                    task.name()
+                );
+            } else {
+                assert_eq!(
+                    d.qpos(),
+                    &want.qpos[..],
+                    "{} episode {ep}: qpos",
+                    task.name()
+                );
+                assert_eq!(
+                    d.qvel(),
+                    &want.qvel[..],
+                    "{} episode {ep}: qvel",
+                    task.name()
+                );
+            }
             if ep == 0 {
                 // The fixture's replay started from this same first episode of the seed.
                 let e = common::max_rel_err(env.state_f64(), &fx.obs0);
-                assert!(e <= TOL, "{}: first observation off by {e:e}", task.name());
+                assert!(
+                    e <= tol(task),
+                    "{}: first observation off by {e:e}",
+                    task.name()
+                );
             }
         }
     }
@@ -64,11 +131,10 @@ fn replayed_actions_match_dm_control() {
         let fx = common::load(task.name());
         assert_eq!(fx.action_repeat, 2);
         let mut env = state_env(task.name(), fx.seed);
-        env.reset_to_state(&fx.init.qpos, &fx.init.qvel, ObsOut::default())
-            .unwrap();
+        start(&mut env, task, &fx, ObsOut::default());
         let e0 = common::max_rel_err(env.state_f64(), &fx.obs0);
         assert!(
-            e0 <= TOL,
+            e0 <= tol(task),
             "{}: first observation off by {e0:e}",
             task.name()
         );
@@ -83,7 +149,7 @@ fn replayed_actions_match_dm_control() {
             );
             let re = (out.reward - fx.rewards[t]).abs() / fx.rewards[t].abs().max(1.0);
             assert!(
-                re <= TOL,
+                re <= tol(task),
                 "{} step {t}: reward {} vs dm_control {}",
                 task.name(),
                 out.reward,
@@ -91,8 +157,13 @@ fn replayed_actions_match_dm_control() {
             );
             let obs = env.state_f64();
             // Raw copies of MuJoCo state (walker: all 24; quadruped: all but the 24 arcsinh'd
-            // force/torque values) must be bitwise equal: the trajectories are identical.
-            let raw = if obs.len() == 24 { 24 } else { 54 };
+            // force/torque values) must be bitwise equal: the trajectories are identical. Jaco's
+            // start is equal only to the IK's rounding, so none of its entries are.
+            let raw = match task.domain() {
+                Domain::Walker => 24,
+                Domain::Quadruped => 54,
+                Domain::Jaco => 0,
+            };
             assert_eq!(
                 &obs[..raw],
                 &fx.obs[t][..raw],
@@ -101,7 +172,7 @@ fn replayed_actions_match_dm_control() {
             );
             let oe = common::max_rel_err(obs, &fx.obs[t]);
             assert!(
-                oe <= TOL,
+                oe <= tol(task),
                 "{} step {t}: observation off by {oe:e}",
                 task.name()
             );
@@ -128,15 +199,15 @@ fn frames_match_dm_control() {
         .unwrap();
         let n = (fx.size * fx.size * 3) as usize;
         let mut px = vec![0u8; n];
-        env.reset_to_state(
-            &fx.init.qpos,
-            &fx.init.qvel,
+        start(
+            &mut env,
+            task,
+            &fx,
             ObsOut {
                 pixels: Some(&mut px),
                 state: None,
             },
-        )
-        .unwrap();
+        );
         let (w, h, want) = common::read_png(&fx.frames.first);
         assert_eq!((w, h), (fx.size, fx.size));
         let (mad, psnr, frac) = common::frame_diff(&px, &want);

@@ -53,6 +53,15 @@ pub fn max_rel_err(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// Largest |a - b| over two equal-length slices.
+pub fn max_abs_err(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
 /// Decodes a fixture PNG into RGB bytes.
 #[cfg(feature = "render")]
 pub fn read_png(name: &str) -> (u32, u32, Vec<u8>) {
