@@ -55,7 +55,8 @@ pub(super) struct PretrainArgs {
     #[arg(long)]
     explorer: String,
     /// The domain, whose primal task provides the frames (its reward is never read): walker
-    /// (walker_stand), quadruped (quadruped_walk) or pointmass. --env overrides it.
+    /// (walker_stand), quadruped (quadruped_walk), jaco (jaco_reach_top_left) or pointmass.
+    /// --env overrides it.
     #[arg(long)]
     domain: Option<String>,
     #[command(flatten)]
@@ -71,9 +72,14 @@ pub(super) struct FinetuneArgs {
     /// The task: a URLB task (walker_run, quadruped_jump, ...); --env names any other env.
     #[arg(long)]
     task: Option<String>,
-    /// Start the actor fresh instead of copying the snapshot's.
+    /// Start the actor fresh instead of copying the snapshot's (the default on Jaco).
     #[arg(long)]
     no_init_actor: bool,
+    /// Copy the snapshot's actor on Jaco too. The paper found the pre-trained actor harmful on
+    /// Jaco's sparse reach tasks (its exploration goal can lie far from the target), so there
+    /// the actor starts fresh unless this is given.
+    #[arg(long, conflicts_with = "no_init_actor")]
+    init_actor: bool,
     /// Copy the snapshot's critic and slow critic too.
     #[arg(long)]
     init_critic: bool,
@@ -85,14 +91,20 @@ pub(super) struct FinetuneArgs {
     common: TrainArgs,
 }
 
+/// Whether fine-tuning copies the snapshot's actor: yes, unless `--no-init-actor`, or on Jaco
+/// without `--init-actor` (the paper's best Jaco setting starts the actor fresh).
+fn copies_actor(f: &FinetuneArgs, env_id: &str) -> bool {
+    !f.no_init_actor && (f.init_actor || !env_id.starts_with("dmc:jaco_"))
+}
+
 /// The reference's pre-training env of each domain (its primal task).
 fn domain_env(domain: &str) -> Result<&'static str> {
     Ok(match domain {
         "walker" => "dmc:walker_stand",
         "quadruped" => "dmc:quadruped_walk",
         "pointmass" => "pointmass",
-        "jaco" => bail!("the jaco domain is not available yet; use walker, quadruped or pointmass"),
-        _ => bail!("--domain {domain}: expected walker, quadruped or pointmass"),
+        "jaco" => "dmc:jaco_reach_top_left",
+        _ => bail!("--domain {domain}: expected walker, quadruped, jaco or pointmass"),
     })
 }
 
@@ -232,7 +244,7 @@ pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
             .from
             .as_ref()
             .map_or(String::new(), |p| p.display().to_string()),
-        init_actor: !f.no_init_actor,
+        init_actor: copies_actor(f, &cfg.env.id),
         init_critic: f.init_critic,
         // MPPI plans on the reward head alone (the zero-shot setting).
         planner_value: f.planner.as_deref() != Some("mppi"),
@@ -632,6 +644,42 @@ mod tests {
                 (10000.0, 50.0, 50.0)
             ]
         );
+    }
+
+    #[test]
+    fn jaco_fine_tunes_a_fresh_actor_unless_asked() {
+        use clap::Parser;
+        let args = |extra: &[&str]| {
+            let cli = crate::cli::Cli::try_parse_from(
+                ["reverie", "finetune", "--task", "x"].iter().chain(extra),
+            )
+            .unwrap();
+            match cli.command {
+                crate::cli::Command::Finetune(f) => f,
+                _ => unreachable!(),
+            }
+        };
+        for (flags, walker, jaco) in [
+            (&[][..], true, false),
+            (&["--init-actor"][..], true, true),
+            (&["--no-init-actor"][..], false, false),
+        ] {
+            let f = args(flags);
+            assert_eq!(copies_actor(&f, "dmc:walker_run"), walker, "{flags:?}");
+            assert_eq!(
+                copies_actor(&f, "dmc:jaco_reach_top_left"),
+                jaco,
+                "{flags:?}"
+            );
+        }
+        assert!(crate::cli::Cli::try_parse_from([
+            "reverie",
+            "finetune",
+            "--init-actor",
+            "--no-init-actor"
+        ])
+        .is_err());
+        assert_eq!(domain_env("jaco").unwrap(), "dmc:jaco_reach_top_left");
     }
 
     #[test]

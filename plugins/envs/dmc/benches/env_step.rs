@@ -154,6 +154,11 @@ fn main() {
         case("quadruped_walk", 64, false, true, 150),
         case("walker_walk", 64, true, false, 1000),
         case("quadruped_walk", 64, true, false, 1000),
+        // Jaco: 125-step episodes, each reset solving IK and settling the brick (both sides).
+        case("jaco_reach_top_left", 0, false, false, 500),
+        case("jaco_reach_top_left", 64, false, false, 150),
+        case("jaco_reach_top_left", 64, false, true, 150),
+        case("jaco_reach_top_left", 64, true, false, 500),
     ];
     println!("load average before: {}", loadavg());
     println!(
@@ -226,7 +231,7 @@ fn main() {
 
 /// How far fast-render frames are from default ones, over the first 100 agent steps.
 fn frame_difference() {
-    for task in ["walker_walk", "quadruped_walk"] {
+    for task in ["walker_walk", "quadruped_walk", "jaco_reach_top_left"] {
         let make = |mode| {
             DmcEnv::new(DmcConfig {
                 task: task.into(),

@@ -1,4 +1,4 @@
-//! Writes docs/dmc-montage.png: the 8 tasks after the fixture's 40 agent steps, three rows —
+//! Writes docs/dmc-montage.png: the 12 tasks after the fixture's 40 agent steps, three rows —
 //! this plugin (default look), dm_control 1.0.50 (the fixture frames), this plugin with
 //! `render = "fast"` — each 64×64 frame scaled 2×.
 //!
@@ -7,7 +7,7 @@
 use std::path::PathBuf;
 
 use mujoco_rs::renderer::png;
-use reverie_env_dmc::{DmcConfig, DmcEnv, ObsOut, RenderMode, Task};
+use reverie_env_dmc::{DmcConfig, DmcEnv, Domain, ObsOut, RenderMode, Task};
 
 #[derive(serde::Deserialize)]
 struct Fx {
@@ -52,8 +52,14 @@ fn rust_frame(task: Task, fx: &Fx, mode: RenderMode) -> Vec<u8> {
     })
     .expect("env");
     let mut px = vec![0u8; (fx.size * fx.size * 3) as usize];
-    env.reset_to_state(&fx.init.qpos, &fx.init.qvel, ObsOut::default())
-        .expect("reset");
+    // Jaco from its seed (as tests/parity.rs: the fixture's state is the seed's first episode,
+    // and a seeded reset also leaves the solver's warm start as dm_control's).
+    if task.domain() == Domain::Jaco {
+        env.reset(ObsOut::default()).expect("reset");
+    } else {
+        env.reset_to_state(&fx.init.qpos, &fx.init.qvel, ObsOut::default())
+            .expect("reset");
+    }
     for a in &fx.actions {
         env.step(a, ObsOut::default()).expect("step");
     }
