@@ -123,6 +123,12 @@ fn plugins_list_shows_first_party_and_c_plugins_with_kinds() {
             "quadruped_walk",
             "quadruped_run",
             "quadruped_jump",
+        ])
+        .chain([
+            "jaco_reach_top_left",
+            "jaco_reach_top_right",
+            "jaco_reach_bottom_left",
+            "jaco_reach_bottom_right",
         ]);
     for t in urlb {
         assert!(
