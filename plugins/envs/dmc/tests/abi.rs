@@ -239,6 +239,61 @@ fn unknown_task_and_bad_config_are_config_errors() {
     assert_eq!(code, RV_ERR_CONFIG);
 }
 
+#[cfg(feature = "render")]
+#[test]
+fn a_jaco_episode_through_the_abi() {
+    let p = Plugin::load();
+    let mut env = p
+        .create("task = \"jaco_reach_bottom_left\"\nseed = 2\nstate = true\n")
+        .unwrap();
+    let s = env.spec();
+    assert_eq!(
+        (
+            s.action_dim,
+            s.state_dim,
+            s.obs_height,
+            s.obs_width,
+            s.obs_channels
+        ),
+        (9, 55, 64, 64, 3)
+    );
+    assert_eq!((s.action_repeat, s.max_steps), (2, 125));
+    let (mut px, mut st) = (vec![0u8; 64 * 64 * 3], vec![0f32; 55]);
+    env.reset(&mut px, &mut st).unwrap();
+    assert!(distinct_colours(&px) > 50, "jaco frame looks flat");
+    // A walker-sized action is refused, naming the sizes; the episode goes on.
+    let (code, msg) = env.step(&[0.0; 6], &mut px, &mut st).unwrap_err();
+    assert_eq!(code, RV_ERR_INVALID_ARGUMENT);
+    assert!(msg.contains("6 values") && msg.contains("takes 9"), "{msg}");
+    let mut total = 0.0;
+    for t in 0..125 {
+        let a: Vec<f32> = (0..9).map(|i| (0.1 * (t * 9 + i) as f32).sin()).collect();
+        let r = env.step(&a, &mut px, &mut st).unwrap();
+        assert_eq!(r.is_last == 1, t == 124, "is_last at agent step {t}");
+        assert!(st.iter().all(|v| v.is_finite()));
+        total += r.reward;
+    }
+    assert!((0.0..=250.0).contains(&total), "return {total}");
+}
+
+#[test]
+fn a_missing_jaco_scene_names_the_set_up_script() {
+    let p = Plugin::load();
+    let empty = std::env::temp_dir().join(format!("reverie-no-jaco-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let cfg = format!(
+        "task = \"jaco_reach_top_left\"\nimage_size = 0\nstate = true\nassets_dir = \"{}\"\n",
+        empty.display()
+    );
+    let (code, msg) = p.create(&cfg).err().unwrap();
+    assert_eq!(code, RV_ERR_IO);
+    assert!(
+        msg.contains("jaco/jaco_reach.xml") && msg.contains("setup-mujoco.sh"),
+        "{msg}"
+    );
+    std::fs::remove_dir_all(&empty).unwrap();
+}
+
 #[test]
 fn missing_asset_folder_is_an_io_error() {
     let p = Plugin::load();
