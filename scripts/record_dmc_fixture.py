@@ -127,6 +127,16 @@ def f64list(a):
     return [float(x) for x in np.asarray(a, dtype=np.float64).ravel()]
 
 
+def fixed_actions(steps, nu):
+    """The replayed actions: seeded uniform draws in [-1, 1] (float32), the first three rows the
+    exact edge values 0, +1 and -1."""
+    actions = np.random.RandomState(12345).uniform(-1.0, 1.0, size=(steps, nu)).astype(np.float32)
+    actions[0, :] = 0.0
+    actions[1, :] = 1.0
+    actions[2, :] = -1.0
+    return actions
+
+
 def record(task, seed, steps, repeat, out_dir, size, episodes):
     from PIL import Image
 
@@ -154,12 +164,7 @@ def record(task, seed, steps, repeat, out_dir, size, episodes):
     cam = CAMERA[domain]
     frames["first"] = physics.render(size, size, camera_id=cam)
 
-    rng = np.random.RandomState(12345)
-    actions = rng.uniform(-1.0, 1.0, size=(steps, nu)).astype(np.float32)
-    # Add a few exact edge values: the bounds themselves and zero.
-    actions[0, :] = 0.0
-    actions[1, :] = 1.0
-    actions[2, :] = -1.0
+    actions = fixed_actions(steps, nu)
     rews, obs, ctrls = [], [], []
     for a in actions:
         total = 0.0
@@ -424,11 +429,7 @@ def record_jaco(task, seed, steps, repeat, out_dir, size, episodes, xml_sha256):
     frames = {"first": physics.render(size, size, camera_id=cam)}
 
     nu = env.action_spec().shape[0]
-    rng = np.random.RandomState(12345)
-    actions = rng.uniform(-1.0, 1.0, size=(steps, nu)).astype(np.float32)
-    actions[0, :] = 0.0
-    actions[1, :] = 1.0
-    actions[2, :] = -1.0
+    actions = fixed_actions(steps, nu)
     rews, obs, ctrls = [], [], []
     for a in actions:
         ts = env.step(a)
