@@ -496,6 +496,35 @@ def record_tolerance(out_dir):
     print(f"tolerance: {len(cases)} cases")
 
 
+def record_jaco_inits(out_dir, seeds, episodes):
+    """jaco_inits.json: for every reach task, the initial qpos/qvel of `episodes` resets of each of
+    `seeds`, with how each reset got there (targets rejected, IK restarts), so the plugin's port of
+    the composer's initialisation is checked across its branches, not only on four seeds."""
+    rec, totals = {}, collections.Counter()
+    for t in [x for x in TASKS if x.startswith(JACO_PREFIX)]:
+        rows = []
+        for seed in seeds:
+            env = export_jaco.make_env(t[len(JACO_PREFIX):], "states", seed)
+            for _ in range(episodes):
+                _, diag = probed_reset(env)
+                p = env.physics
+                rows.append(dict(seed=seed, qpos=f64list(p.data.qpos), qvel=f64list(p.data.qvel),
+                                 rejections=diag["rejections"],
+                                 rejected_ik_failed=diag["rejected_ik_failed"],
+                                 arm_randomizations=diag["arm_randomizations"]))
+                totals["resets"] += 1
+                totals["rejections"] += diag["rejections"]
+                totals["rejected_ik_failed"] += diag["rejected_ik_failed"]
+                totals["arm_randomizations"] += diag["arm_randomizations"]
+            env.close()
+        rec[t] = rows
+    with open(os.path.join(out_dir, "jaco_inits.json"), "w") as f:
+        json.dump(dict(episodes=episodes, seeds=list(seeds), tasks=rec, totals=dict(totals)), f,
+                  separators=(",", ":"))
+        f.write("\n")
+    print(f"jaco_inits: {dict(totals)}")
+
+
 def main():
     here = os.path.dirname(os.path.abspath(__file__))
     default_out = os.path.join(here, "..", "plugins", "envs", "dmc", "tests", "fixtures")
@@ -508,6 +537,8 @@ def main():
     p.add_argument("--episodes", type=int, default=3, help="seeded initial states to record")
     p.add_argument("--tasks", nargs="*", default=None, help="default: all of TASKS (and tolerance.json)")
     p.add_argument("--tolerance", action="store_true", help="also write tolerance.json when --tasks is given")
+    p.add_argument("--jaco-inits", action="store_true",
+                   help="also write jaco_inits.json when --tasks is given (seeds 100-119, 3 resets each)")
     args = p.parse_args()
     tasks = TASKS if args.tasks is None else args.tasks
     os.makedirs(args.out, exist_ok=True)
@@ -517,6 +548,8 @@ def main():
     def seed_of(t):
         return args.seed + TASKS.index(t) if t in TASKS else args.seed
 
+    if args.tasks is None or args.jaco_inits:
+        record_jaco_inits(args.out, range(100, 120), 3)
     xml_sha256 = jaco_xml_hashes(seed_of) if any(t.startswith(JACO_PREFIX) for t in tasks) else {}
     for t in tasks:
         if t.startswith(JACO_PREFIX):

@@ -22,16 +22,38 @@ mod common;
 use reverie_env_dmc::{DmcConfig, DmcEnv, Domain, ObsOut, Task};
 
 const TOL: f64 = 1e-9;
-/// Jaco's seeded initial qpos and qvel (absolute), and its observations and rewards along the
-/// replay (relative, as `TOL`). Looser than walker's and quadruped's because NumPy's 1-D `dot`
-/// rounds differently per CPU: FMA-accumulated on the AVX-512 machine that recorded the other
-/// fixtures (what `libm::dot_norm` follows), a plain sequential sum on the AVX2 machine that
-/// recorded Jaco's (0 of 5,000 random 4-vectors differ from it there). The brick's yaw quaternion
-/// is normalised by that norm; one ulp of tilt grows into ~1e-8 m/s of brick velocity while it
-/// settles (bottom_right, episode 0). The other 11 Jaco episodes agree to ~1e-15.
-const JACO_QPOS_TOL: f64 = 1e-9;
-const JACO_QVEL_TOL: f64 = 1e-7;
+/// Jaco's seeded initial states, absolute: the arm and fingers (the IK's result) and the brick,
+/// whose looser bounds come from NumPy's 1-D `dot` rounding differently per CPU — FMA-accumulated
+/// on the AVX-512 machine that recorded the walker and quadruped fixtures (what `libm::dot_norm`
+/// follows, bitwise there), a plain sequential sum on the AVX2 machine that recorded Jaco's (0 of
+/// 5,000 random 4-vectors differ from that there). The brick's yaw quaternion is normalised by that
+/// norm; where the two orders differ by an ulp, the brick settles with a tilt of 1e-11..1e-9 on
+/// one side and drifts up to 3e-9 m, 8e-7 m/s. Measured on the 240 starts of `jaco_inits.json`:
+/// 228 within 1e-14, the other 12 (three seed/episode pairs, in all four tasks) only in the brick;
+/// with a sequential norm in `z_rotation` all 240 are within 1.8e-15 (tried, not kept: the plugin
+/// has one NumPy norm). Observations and rewards along the replay are relative, as `TOL`.
+const JACO_ROBOT_TOL: f64 = 1e-12;
+const JACO_BRICK_QPOS_TOL: f64 = 1e-8;
+const JACO_BRICK_QVEL_TOL: f64 = 2e-6;
 const JACO_TOL: f64 = 1e-6;
+/// qpos / qvel entries of the arm and fingers (the brick's free joint follows).
+const JACO_ROBOT: usize = 9;
+
+/// (robot, brick qpos, brick qvel) absolute differences of a Jaco start from dm_control's.
+fn jaco_start_err(p: &reverie_env_dmc::physics::Physics, qpos: &[f64], qvel: &[f64]) -> [f64; 3] {
+    let (q, v) = (p.data().qpos(), p.data().qvel());
+    let robot = common::max_abs_err(&q[..JACO_ROBOT], &qpos[..JACO_ROBOT])
+        .max(common::max_abs_err(&v[..JACO_ROBOT], &qvel[..JACO_ROBOT]));
+    [
+        robot,
+        common::max_abs_err(&q[JACO_ROBOT..], &qpos[JACO_ROBOT..]),
+        common::max_abs_err(&v[JACO_ROBOT..], &qvel[JACO_ROBOT..]),
+    ]
+}
+
+fn jaco_start_ok(e: [f64; 3]) -> bool {
+    e[0] <= JACO_ROBOT_TOL && e[1] <= JACO_BRICK_QPOS_TOL && e[2] <= JACO_BRICK_QVEL_TOL
+}
 
 /// The observation and reward tolerance of a task.
 fn tol(task: Task) -> f64 {
@@ -77,16 +99,16 @@ fn seeded_resets_equal_dm_control() {
             env.reset(ObsOut::default()).unwrap();
             let d = env.physics().data();
             if is_jaco(task) {
-                let (eq, ev) = (
-                    common::max_abs_err(d.qpos(), &want.qpos),
-                    common::max_abs_err(d.qvel(), &want.qvel),
-                );
+                let e = jaco_start_err(env.physics(), &want.qpos, &want.qvel);
                 eprintln!(
-                    "{} episode {ep}: qpos off by {eq:e}, qvel by {ev:e}",
-                    task.name()
+                    "{} episode {ep}: robot off by {:e}, brick qpos {:e}, qvel {:e}",
+                    task.name(),
+                    e[0],
+                    e[1],
+                    e[2]
                 );
                 assert!(
-                    eq <= JACO_QPOS_TOL && ev <= JACO_QVEL_TOL,
+                    jaco_start_ok(e),
                     "{} episode {ep}: qpos {:?} vs dm_control {:?}",
                     task.name(),
                     d.qpos(),
@@ -123,6 +145,54 @@ fn seeded_resets_equal_dm_control() {
             }
         }
     }
+}
+
+/// `jaco_inits.json`: 20 seeds × 3 resets of every reach task (240 starts, 388 IK restarts from
+/// random arm poses among them; no target was ever rejected for a collision).
+#[test]
+fn jaco_starts_equal_dm_control_across_seeds() {
+    #[derive(serde::Deserialize)]
+    struct Start {
+        seed: u64,
+        qpos: Vec<f64>,
+        qvel: Vec<f64>,
+    }
+    #[derive(serde::Deserialize)]
+    struct Inits {
+        episodes: usize,
+        tasks: std::collections::BTreeMap<String, Vec<Start>>,
+    }
+    let path = common::fixture_dir().join("jaco_inits.json");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let inits: Inits = serde_json::from_str(&text).unwrap();
+    assert_eq!(inits.tasks.len(), 4);
+    let (mut worst, mut exact) = ([0.0f64; 3], 0);
+    for (name, starts) in &inits.tasks {
+        for seed_starts in starts.chunks(inits.episodes) {
+            let mut env = state_env(name, seed_starts[0].seed);
+            for (ep, want) in seed_starts.iter().enumerate() {
+                env.reset(ObsOut::default()).unwrap();
+                let e = jaco_start_err(env.physics(), &want.qpos, &want.qvel);
+                assert!(
+                    jaco_start_ok(e),
+                    "{name} seed {} episode {ep}: robot off by {:e}, brick qpos {:e}, qvel {:e}",
+                    want.seed,
+                    e[0],
+                    e[1],
+                    e[2]
+                );
+                for (w, x) in worst.iter_mut().zip(e) {
+                    *w = w.max(x);
+                }
+                exact += usize::from(e.iter().all(|&x| x <= 1e-14));
+            }
+        }
+    }
+    let n: usize = inits.tasks.values().map(Vec::len).sum();
+    eprintln!(
+        "{n} Jaco starts: {exact} within 1e-14; worst robot {:e}, brick qpos {:e}, qvel {:e}",
+        worst[0], worst[1], worst[2]
+    );
 }
 
 #[test]
