@@ -3,6 +3,12 @@
 //! actor's, and the model's prediction of the mass's pixels (the numbers behind the open-loop
 //! strip) improves. Its own test binary, so that it has the machine to itself (two training tests
 //! in one process share candle's thread pools and slow each other down).
+//!
+//! It fails when the pixel path is broken: planted on 2026-12-18 in `train::obs` (the one
+//! frame-to-input conversion of acting and training), reading the HWC frame as if it were CHW (a
+//! channel-order bug) and dropping the −0.5 shift (a scaling bug) each failed it within 44 s, at
+//! the mass-pixel check: the replayed model inputs no longer hold the mass's colour where the
+//! frame shows the mass.
 
 mod smoke;
 
