@@ -99,20 +99,33 @@ pub const SMALL: &[&str] = &[
 /// `tiny-pixels`: 32×32 frames) on the point mass, updates from frame 400, into the run folder
 /// `run`; returns the newest checkpoint's agent file.
 pub fn train_tiny(run: &Path, preset: &str) -> PathBuf {
-    let out = Command::new(build_dir().join("reverie"))
-        .args(["train", "--quiet", "--preset", preset, "--env", "pointmass"])
-        .args(["--frames", "600", "--run"])
-        .arg(run)
-        .args(SMALL)
-        .args(["--set", "train.eval_every_frames=0"])
+    reverie_ok(
+        "train",
+        Command::new(build_dir().join("reverie"))
+            .args(["train", "--quiet", "--preset", preset, "--env", "pointmass"])
+            .args(["--frames", "600", "--run"])
+            .arg(run)
+            .args(SMALL)
+            .args(["--set", "train.eval_every_frames=0"]),
+    );
+    latest_agent(run)
+}
+
+/// Runs a `reverie` command on one thread and fails the test with its stderr if it fails.
+fn reverie_ok(what: &str, cmd: &mut Command) {
+    let out = cmd
         .env("RAYON_NUM_THREADS", "1")
         .output()
         .expect("run reverie");
     assert!(
         out.status.success(),
-        "reverie train failed: {}",
+        "reverie {what} failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// The agent file of a run's newest checkpoint (`ckpt/LATEST`).
+fn latest_agent(run: &Path) -> PathBuf {
     let latest = std::fs::read_to_string(run.join("ckpt/LATEST")).expect("ckpt/LATEST");
     run.join("ckpt")
         .join(latest.trim())
@@ -123,27 +136,23 @@ pub fn train_tiny(run: &Path, preset: &str) -> PathBuf {
 /// `reverie` binary: 800 frames of the tiny preset on the point mass, updates from frame 400, a
 /// snapshot at 600, into the run folder `run`; returns the snapshot's folder.
 pub fn pretrain_snapshot(run: &Path, explorer: &str, config: &str) -> PathBuf {
-    let out = Command::new(build_dir().join("reverie"))
-        .args([
-            "pretrain",
-            "--quiet",
-            "--explorer",
-            explorer,
-            "--preset",
-            "tiny",
-        ])
-        .args(["--env", "pointmass", "--frames", "800", "--run"])
-        .arg(run)
-        .args(["--set", "explore.snapshots=[600]", "--set"])
-        .arg(format!("explore.config=\"{config}\""))
-        .args(SMALL)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .expect("run reverie");
-    assert!(
-        out.status.success(),
-        "reverie pretrain failed: {}",
-        String::from_utf8_lossy(&out.stderr)
+    reverie_ok(
+        "pretrain",
+        Command::new(build_dir().join("reverie"))
+            .args(["pretrain", "--quiet", "--explorer", explorer])
+            .args([
+                "--preset",
+                "tiny",
+                "--env",
+                "pointmass",
+                "--frames",
+                "800",
+                "--run",
+            ])
+            .arg(run)
+            .args(["--set", "explore.snapshots=[600]", "--set"])
+            .arg(format!("explore.config=\"{config}\""))
+            .args(SMALL),
     );
     let snaps: Vec<_> = std::fs::read_dir(run.join("snapshots"))
         .expect("the run's snapshots/")
@@ -159,27 +168,17 @@ pub fn pretrain_snapshot(run: &Path, explorer: &str, config: &str) -> PathBuf {
 pub fn skill_agent(root: &Path) -> (PathBuf, PathBuf) {
     let snap = pretrain_snapshot(&root.join("pre"), "diayn", "skill_dim = 4\\nhidden = 32");
     let ft = root.join("ft");
-    let out = Command::new(build_dir().join("reverie"))
-        .args(["finetune", "--quiet", "--from"])
-        .arg(&snap)
-        .args(["--frames", "1200", "--run"])
-        .arg(&ft)
-        .args(["--set", "finetune.skill_regress_states=64"])
-        .args(SMALL)
-        .env("RAYON_NUM_THREADS", "1")
-        .output()
-        .expect("run reverie");
-    assert!(
-        out.status.success(),
-        "reverie finetune failed: {}",
-        String::from_utf8_lossy(&out.stderr)
+    reverie_ok(
+        "finetune",
+        Command::new(build_dir().join("reverie"))
+            .args(["finetune", "--quiet", "--from"])
+            .arg(&snap)
+            .args(["--frames", "1200", "--run"])
+            .arg(&ft)
+            .args(["--set", "finetune.skill_regress_states=64"])
+            .args(SMALL),
     );
-    let latest = std::fs::read_to_string(ft.join("ckpt/LATEST")).expect("ckpt/LATEST");
-    let file = ft
-        .join("ckpt")
-        .join(latest.trim())
-        .join("agent.safetensors");
-    (snap, file)
+    (snap, latest_agent(&ft))
 }
 
 /// The last line of `examples/c/host.c`'s output (`episodes N return_mean R step_ms_p50 X
