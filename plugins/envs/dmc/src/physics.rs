@@ -287,7 +287,7 @@ impl Physics {
     /// `initialize_episode` draws from `rng`; leaving it runs a forward without actuation.
     pub fn initialize_episode(&mut self, rng: &mut RandomState) -> Result<(), DmcError> {
         self.reset_data();
-        match self.layout.clone() {
+        match self.layout {
             Layout::Walker { .. } => self.randomize_limited_and_rotational_joints(rng)?,
             Layout::Quadruped { root_qpos, .. } => {
                 let mut q = [rng.gauss(), rng.gauss(), rng.gauss(), rng.gauss()];
@@ -297,7 +297,7 @@ impl Physics {
                 }
                 self.find_non_contacting_height(root_qpos, q)?;
             }
-            Layout::Jaco(jaco) => jaco.initialize_episode(&mut self.data, rng)?,
+            Layout::Jaco(ref jaco) => jaco.initialize_episode(&mut self.data, rng)?,
         }
         self.forward_without_actuation();
         Ok(())
