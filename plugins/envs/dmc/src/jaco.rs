@@ -14,6 +14,7 @@ use mujoco_rs::wrappers::mj_model::{MjtJoint, MjtObjBase};
 
 use crate::error::DmcError;
 use crate::libm::dot_norm;
+use crate::physics::{id, sensor_adr};
 use crate::rng::RandomState;
 use crate::tasks::{self, Task};
 
@@ -85,14 +86,6 @@ pub struct JacoLayout {
     tcp_box: [[f64; 3]; 2],
 }
 
-fn id(m: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize, DmcError> {
-    m.name_to_id(kind, name).ok_or_else(|| {
-        DmcError::Model(format!(
-            "the Jaco scene has no {kind:?} named {name:?}; regenerate it with scripts/setup-mujoco.sh"
-        ))
-    })
-}
-
 const ARM: &str = "jaco_arm/";
 const HAND: &str = "jaco_arm/jaco_hand/";
 const BRICK: &str = "duplo2x4/";
@@ -103,9 +96,7 @@ impl JacoLayout {
             .jaco_target()
             .ok_or_else(|| DmcError::Model(format!("{} is not a Jaco task", task.name())))?;
         let joint = |name: &str| id(m, MjtObjBase::mjOBJ_JOINT, name);
-        let sensor = |name: &str| -> Result<usize, DmcError> {
-            Ok(m.sensor_adr()[id(m, MjtObjBase::mjOBJ_SENSOR, name)?] as usize)
-        };
+        let sensor = |name: &str| sensor_adr(m, name);
         let (mut arm_qpos, mut arm_dof, mut arm_bounds) = ([0; 6], [0; 6], [[0.0; 2]; 6]);
         let (mut arm_axis, mut arm_torque) = ([[0.0; 3]; 6], [0; 6]);
         for k in 0..6 {

@@ -127,13 +127,13 @@ pub fn load_model(task: Task, assets: &Path) -> Result<MjModel, DmcError> {
     }
 }
 
-fn id(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize, DmcError> {
+pub(crate) fn id(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize, DmcError> {
     model
         .name_to_id(kind, name)
         .ok_or_else(|| DmcError::Model(format!("model has no {kind:?} named {name:?}")))
 }
 
-fn sensor_adr(model: &MjModel, name: &str) -> Result<usize, DmcError> {
+pub(crate) fn sensor_adr(model: &MjModel, name: &str) -> Result<usize, DmcError> {
     let s = id(model, MjtObjBase::mjOBJ_SENSOR, name)?;
     Ok(model.sensor_adr()[s] as usize)
 }
