@@ -24,6 +24,10 @@ cargo test --workspace -- --skip tiny_pixels_preset_learns_pointmass_from_pixels
 # (the tests of reference_fixtures.rs, by name: `-p`/`--test` would resolve other features and
 # rebuild candle).
 REVERIE_KERNELS=0 cargo test --workspace -- matches_torch
+# The CUDA build compiles (there is no GPU here): the toolkit from PyPI, then every crate with the
+# `cuda` features into target/cuda, unoptimised. nvcc compiles candle's kernels one file at a time,
+# so this runs on one core beside the pixel smoke test.
+bash scripts/build-cuda.sh --check
 status=0
 wait "$smoke" || status=$?
 cat "$out/pixel-smoke.log"

@@ -447,11 +447,13 @@ def act_bench(P, steps, reps, threads):
 
 
 def bench(argv):
-    """bench wm|ac|act [--batch 50] [--seq 50] [--threads 2] [--reps 3] [--warmup 1] [--steps 100]:
+    """bench wm|ac|act [--batch 50] [--seq 50] [--threads 2] [--reps 3] [--warmup 1] [--steps 100]
+    [--device cpu|cuda] [--autocast 0|1]:
     one world-model update (forward, backward, clip 100, decay, Adam), one actor-critic update
     (imagination H=15 from all B*T posterior states, actor and critic steps) or one acting step
-    (`act_bench`) at the reference sizes, in fp32 eager mode (the reference itself runs fp16
-    autocast, which the CPU does not accelerate)."""
+    (`act_bench`) at the reference sizes, in fp32 eager mode, or (wm, ac) with `--autocast 1`
+    under torch.autocast bfloat16 (on CUDA float16, as the reference's `precision: 16`); a GPU
+    update is timed to torch.cuda.synchronize."""
     import resource
     import statistics
     import time
@@ -460,6 +462,7 @@ def bench(argv):
     opt = {argv[i].lstrip("-"): argv[i + 1] for i in range(1, len(argv) - 1, 2)}
     b, t = int(opt.get("batch", 50)), int(opt.get("seq", 50))
     threads, reps, warm = int(opt.get("threads", 2)), int(opt.get("reps", 3)), int(opt.get("warmup", 1))
+    device, autocast = opt.get("device", "cpu"), opt.get("autocast", "0") == "1"
     torch.set_num_threads(threads)
     CFG = json.loads(json.dumps(CFG))
     CFG["model"].update({
@@ -492,6 +495,12 @@ def bench(argv):
             s.o.step()
 
     batch = batch_for("pixels", g, b, t)
+    if device != "cpu":
+        # Weights and batch drawn on the CPU (the same values), then moved; later draws on device.
+        P = {k: v.detach().to(device).requires_grad_(True) for k, v in P.items()}
+        batch = {k: v.to(device) for k, v in batch.items()}
+        torch.set_default_device(device)
+        group = lambda pre: [P[k] for k in P if k.startswith(pre)]
     wm_opt = RefOpt(group(("encoder.", "rssm.", "decoder.", "heads.")), 3e-4)
     actor_opt, critic_opt = RefOpt(group("actor."), 8e-5), RefOpt(group("critic."), 8e-5)
     with torch.no_grad():
@@ -515,14 +524,26 @@ def bench(argv):
         for p in P.values():
             p.requires_grad_(True)
 
-    f = wm_step if which == "wm" else ac_step
+    step = wm_step if which == "wm" else ac_step
+    dtype = torch.float16 if device.startswith("cuda") else torch.bfloat16
+
+    def f():
+        if autocast:
+            with torch.autocast(device.split(":")[0], dtype=dtype):
+                step()
+        else:
+            step()
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+
     ts = []
     for i in range(warm + reps):
         t0 = time.perf_counter(); f(); dt = (time.perf_counter() - t0) * 1e3
         if i >= warm:
             ts.append(dt)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps(dict(fw="torch", bench=f"{which}_update", variant=f"b{b}_t{t}", threads=str(threads),
+    fw = "torch-autocast" if autocast else "torch"
+    print(json.dumps(dict(fw=fw, bench=f"{which}_update", variant=f"b{b}_t{t}", device=device, threads=str(threads),
                           median_ms=round(statistics.median(ts), 3), min_ms=round(min(ts), 3), reps=len(ts),
                           all_ms=[round(x, 1) for x in ts], peak_rss_mb=round(peak))), flush=True)
 

@@ -330,6 +330,8 @@ fn explorer_case(p: &Raw, seed: u64) -> bool {
         obs_height: 0,
         obs_width: 0,
         obs_state_dim: 3,
+        device: RV_DEVICE_CPU,
+        device_ordinal: 0,
     };
     if r.below(8) == 0 {
         match r.below(3) {

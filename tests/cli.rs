@@ -271,3 +271,91 @@ fn out_of_range_settings_are_refused_before_anything_starts() {
         assert!(!run.join("ckpt").exists(), "{set}: the run started");
     }
 }
+
+/// Every file under `dir` with its bytes.
+fn files(dir: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn devices_are_refused_before_anything_is_written_and_never_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    // This is the default build: CUDA names the feature, a misspelling the accepted forms.
+    let refusals = [
+        ("cuda:0", "--features cuda"),
+        ("gpu", "expected cpu, cuda or cuda:N"),
+    ];
+    for (device, says) in refusals {
+        let run = dir.path().join(device.replace(':', "_"));
+        let (ok, _, err) = reverie(&[
+            "train",
+            "--preset",
+            "tiny",
+            "--env",
+            "pointmass",
+            "--frames",
+            "100",
+            "--quiet",
+            "--run",
+            run.to_str().unwrap(),
+            "--device",
+            device,
+        ]);
+        assert!(
+            !ok && err.contains("--device: device") && err.contains(says),
+            "{err}"
+        );
+        assert!(!run.exists(), "{device}: the run folder was created");
+    }
+    let run = dir.path().join("run");
+    let agent = train_tiny(&run, "tiny");
+    let r = run.to_str().unwrap();
+    let before = files(&run);
+    for (device, says) in refusals {
+        let (ok, _, err) = reverie(&["train", "--run", r, "--resume", "--device", device]);
+        assert!(!ok && err.contains(says), "{err}");
+        assert!(
+            files(&run) == before,
+            "a refused resume on {device} changed the run"
+        );
+        let (ok, _, err) = reverie(&["agent", "run", r, "--device", device]);
+        assert!(
+            !ok && err.contains("options.device") && err.contains(says),
+            "{err}"
+        );
+    }
+    // Neither the stored config nor the checkpoint says where it was trained, so it opens on any
+    // device: the config parses without a device key, and no metadata key names one.
+    let cfg = std::fs::read_to_string(run.join("config.resolved.toml")).unwrap();
+    assert!(!cfg.contains("device"), "{cfg}");
+    let md = reverie::checkpoint::read_metadata(&agent).unwrap();
+    assert!(
+        md.iter()
+            .all(|(k, v)| !k.contains("device") && !v.contains("device")),
+        "{md:?}"
+    );
+    let (ok, out, err) = reverie(&[
+        "agent",
+        "run",
+        r,
+        "--device",
+        "cpu",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "5",
+    ]);
+    assert!(ok && out.contains("(5 steps)"), "{out}{err}");
+}

@@ -98,6 +98,7 @@ fn finetuning_copies_the_snapshot_and_trains_on_the_task() {
     let opts = RunOptions {
         dir: root.path().join("inproc"),
         progress: false,
+        device: Device::Cpu,
     };
     let t = Trainer::new(cfg, Registry::discover(vec![build_dir()]).unwrap(), &opts).unwrap();
     let start: std::collections::HashMap<_, _> =

@@ -18,6 +18,8 @@ const DIMS: RvExplorerDims = RvExplorerDims {
     obs_height: 0,
     obs_width: 0,
     obs_state_dim: 3,
+    device: RV_DEVICE_CPU,
+    device_ordinal: 0,
 };
 
 fn descriptor(lib: &Library, id: &str) -> reverie::plugin::Descriptor {

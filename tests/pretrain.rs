@@ -65,6 +65,7 @@ fn trainer(cfg: Config, plugins: &Path, run: &Path) -> anyhow::Result<Trainer> {
     let opts = RunOptions {
         dir: run.to_path_buf(),
         progress: false,
+        device: Device::Cpu,
     };
     Trainer::new(cfg, registry, &opts)
 }
@@ -220,7 +221,7 @@ fn an_explorer_reward_reaches_the_actor_through_its_vjp_as_in_process() {
         &Device::Cpu,
     )
     .unwrap();
-    let mut plugin = ExplorerHost::new(desc, "scale = 3.0", &wm_agent.wm, 7).unwrap();
+    let mut plugin = ExplorerHost::new(desc, "scale = 3.0", &wm_agent.wm, 7, &Device::Cpu).unwrap();
 
     let through_plugin = actor_grads(&mut plugin);
     let in_process = actor_grads(&mut InProcessFeatnorm { scale: 3.0 });

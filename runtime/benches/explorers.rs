@@ -23,7 +23,7 @@ use std::time::Instant;
 use reverie::plugin::{Explorer, Registry};
 use reverie_nn::Rng;
 use reverie_sdk::author::{TensorData, TensorRef};
-use reverie_sdk::RvExplorerDims;
+use reverie_sdk::{RvExplorerDims, RV_DEVICE_CPU};
 
 const ALL: &[&str] = &["lbs", "p2e", "icm", "rnd", "apt", "diayn", "aps"];
 const CLASSES: usize = 32;
@@ -137,6 +137,8 @@ fn main() {
         embed_dim: EMBED as u32,
         action_dim: ACTION as u32,
         seed: 0,
+        device: RV_DEVICE_CPU,
+        device_ordinal: 0,
     };
     let sh = |r: usize, s: usize, rest: &[usize]| -> Vec<i64> {
         let mut v = vec![r as i64, s as i64];

@@ -3,6 +3,7 @@
 //!
 //!     cargo bench -p reverie --bench update -- wm --batch 50 --seq 50 --reps 3 --warmup 1
 //!     cargo bench -p reverie --bench update -- ac --batch 16 --seq 50
+//!     cargo bench -p reverie --features cuda --bench update -- wm --device cuda
 //!     cargo bench -p reverie --bench update -- act --preset cpu-state --steps 100 --reps 7
 //!
 //! `act`: one acting step (`Dreamer::act`, exploring, batch 1) through candle's ops and through
@@ -10,8 +11,11 @@
 //! preset's model (walker: 24-dim state or 64×64×3 pixels, 6 actions); also times the engine's
 //! weight copy after an update and checks that both paths took the same actions.
 //!
+//! `--device` (wm, ac): cpu (default), cuda or cuda:N; a GPU update is timed to the device's
+//! synchronisation.
+//!
 //! Prints one JSON line per measurement (fw, bench, variant, threads, median_ms, min_ms, reps,
-//! all_ms, peak_rss_mb). Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the caller.
+//! all_ms, peak_rss_mb; wm and ac also device). Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the caller.
 
 use std::time::Instant;
 
@@ -59,7 +63,12 @@ fn main() {
     let (b, t) = (arg(&args, "--batch", 50), arg(&args, "--seq", 50));
     let (reps, warm) = (arg(&args, "--reps", 3), arg(&args, "--warmup", 1));
     let a = 6;
-    let dev = Device::Cpu;
+    let dev = args
+        .iter()
+        .position(|a| a == "--device")
+        .and_then(|i| args.get(i + 1))
+        .map_or(Ok(Device::Cpu), |s| reverie_nn::device::parse(s))
+        .unwrap_or_else(|e| panic!("--device: {e}"));
     let mut rng = Rng::new(0);
     let obs = ObsSpace::Pixels {
         height: 64,
@@ -99,6 +108,7 @@ fn main() {
                 .update_behavior(&start, None, &mut rng, &mut m)
                 .unwrap();
         }
+        dev.synchronize().unwrap();
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         assert!(m.missing_grads.is_empty());
         if i >= warm {
@@ -109,7 +119,8 @@ fn main() {
     let all: Vec<String> = times.iter().map(|x| format!("{x:.1}")).collect();
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     println!(
-        "{{\"fw\":\"candle\",\"bench\":\"{which}_update\",\"variant\":\"b{b}_t{t}\",\"threads\":\"{threads}\",\"median_ms\":{:.3},\"min_ms\":{min:.3},\"reps\":{},\"all_ms\":[{}],\"peak_rss_mb\":{:.0}}}",
+        "{{\"fw\":\"candle\",\"bench\":\"{which}_update\",\"variant\":\"b{b}_t{t}\",\"device\":\"{}\",\"threads\":\"{threads}\",\"median_ms\":{:.3},\"min_ms\":{min:.3},\"reps\":{},\"all_ms\":[{}],\"peak_rss_mb\":{:.0}}}",
+        reverie_nn::device::label(&dev),
         median(&mut times),
         times.len(),
         all.join(","),

@@ -31,6 +31,7 @@ class Agent:
         batch: int = 1,
         explore: bool = False,
         plugin_path: Sequence[_Path] = (),
+        device: str = "cpu",
     ) -> "Agent": ...
     @property
     def spec(self) -> dict[str, Any]: ...

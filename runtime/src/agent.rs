@@ -12,8 +12,9 @@
 //!
 //! A step is the acting step of training without the learning: the posterior update from the
 //! observation and the previous action (encoder, RSSM), then an action from the planner (a
-//! plugin through `rv_model_t`, as in fine-tuning) or from the actor. The actor runs on the host
-//! acting engine (`kernels::act`, no allocation per step); a planner runs on the candle path.
+//! plugin through `rv_model_t`, as in fine-tuning) or from the actor. On the CPU the actor runs on
+//! the host acting engine (`kernels::act`, no allocation per step) and a planner's model calls on
+//! the host imagination engine; on a GPU (`AgentOptions::device`) both run on candle's ops.
 //! One agent serves `batch` environments ("slots"), each with its own latent state, previous
 //! action and planner instance (warm start); `step_batch` steps them in one call.
 //!
@@ -35,7 +36,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
-use reverie_nn::{kernels, Rng};
+use reverie_nn::Rng;
 
 use crate::checkpoint::{self, RunCheckpoints, AGENT_FILE};
 use crate::model::{ObsSpace, State};
@@ -81,6 +82,10 @@ pub struct AgentOptions {
     /// Plugin folders searched before the default path (`REVERIE_PLUGIN_PATH`, the executable's
     /// folder).
     pub plugin_path: Vec<PathBuf>,
+    /// Where the networks run: `cpu`, `cuda` or `cuda:N` ([`reverie_nn::device::parse`]; CUDA
+    /// needs a build with the `cuda` feature). Off the CPU, acting and planning run on candle's
+    /// ops instead of the host engines.
+    pub device: String,
 }
 
 impl Default for AgentOptions {
@@ -94,6 +99,7 @@ impl Default for AgentOptions {
             batch: 1,
             explore: false,
             plugin_path: Vec::new(),
+            device: "cpu".into(),
         }
     }
 }
@@ -290,6 +296,8 @@ impl Agent {
                 ))
             }
         };
+        let device = reverie_nn::device::parse(&options.device)
+            .map_err(|e| error(Argument, format!("options.device: {e}")))?;
         let loaded = checkpoint::load(&file).map_err(|e| ck(format!("{e:#}")))?;
         checkpoint::check_version(&loaded).map_err(|e| ck(format!("{name}: {e:#}")))?;
         let meta = |key: &str| loaded.meta(key).map_err(|e| ck(format!("{name}: {e:#}")));
@@ -331,7 +339,7 @@ impl Agent {
             }
         };
         let mut rng = Rng::new(options.seed);
-        let mut dreamer = Dreamer::new(&cfg.agent, &obs, action_dim, &mut rng, &Device::Cpu)
+        let mut dreamer = Dreamer::new(&cfg.agent, &obs, action_dim, &mut rng, &device)
             .map_err(|e| ck(format!("{name}: its config does not build a model: {e}")))?;
         dreamer
             .load_parameters(&loaded.tensors)
@@ -381,7 +389,7 @@ impl Agent {
                     })?;
                 Some(p)
             };
-            let act = if kernels::enabled() {
+            let act = if dreamer.has_host_engines() {
                 dreamer.initial_act_state_host()
             } else {
                 dreamer.initial_act_state_candle().and_then(|mut act| {
@@ -634,7 +642,8 @@ impl Agent {
                     .map_err(step_error)?
             }
             (act, planner) => {
-                let t = input_tensor(input, &spec.obs).map_err(|e| step_error(e.into()))?;
+                let t = input_tensor(input, &spec.obs, dreamer.device())
+                    .map_err(|e| step_error(e.into()))?;
                 match planner {
                     Some(p) => {
                         let step = (&t, first);
@@ -831,7 +840,7 @@ impl Agent {
                 })?;
             }
         }
-        let dev = Device::Cpu;
+        let dev = self.dreamer.device().clone();
         for (slot, saved) in self.slots.iter_mut().zip(decoded) {
             let SavedSlot {
                 deter,
@@ -900,15 +909,14 @@ fn onehot_indices(v: &[f32], groups: usize, classes: usize) -> Result<Option<Vec
 }
 
 /// The model input (1, ...) of one pre-processed observation.
-fn input_tensor(input: &[f32], space: &ObsSpace) -> candle_core::Result<Tensor> {
-    let dev = Device::Cpu;
+fn input_tensor(input: &[f32], space: &ObsSpace, dev: &Device) -> candle_core::Result<Tensor> {
     match space {
         ObsSpace::Pixels {
             height,
             width,
             channels,
-        } => Tensor::from_slice(input, (1, *channels, *height, *width), &dev),
-        ObsSpace::State { dim } => Tensor::from_slice(input, (1, *dim), &dev),
+        } => Tensor::from_slice(input, (1, *channels, *height, *width), dev),
+        ObsSpace::State { dim } => Tensor::from_slice(input, (1, *dim), dev),
     }
 }
 

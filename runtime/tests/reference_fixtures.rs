@@ -3,10 +3,11 @@
 //!
 //! Tolerances (both sides compute in f32): scalar losses to a relative error of 1e-5, tensors
 //! and gradients to a relative L2 error ‖candle − torch‖ / ‖torch‖ of 1e-4 per tensor.
+//! `REVERIE_TEST_DEVICE=cuda` (a `--features reverie/cuda` build) runs the same checks on a GPU.
 
 mod common;
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Tensor, Var};
 use common::{rel_err, Fixture};
 use reverie::behavior::{lambda_return, Actor};
 use reverie::model::{kl_balance, State};
@@ -195,7 +196,7 @@ fn kl_balance_matches_torch_above_and_below_free_nats() {
 fn truncated_normal_actor_matches_torch() {
     let fx = Fixture::load("parts.safetensors");
     let cfg: AgentConfig = serde_json::from_str(&fx.meta["config"]).unwrap();
-    let dev = Device::Cpu;
+    let dev = common::device();
     let mut store = ParamStore::new();
     let feat = fx.get("actor.feat").clone();
     let a: usize = fx.meta["action_dim"].parse().unwrap();

@@ -41,6 +41,10 @@
 // Device of a tensor view: host memory. Other values are reserved.
 #define RV_DEVICE_CPU 0
 
+// `rv_explorer_dims_t.device`: the host's networks run on an NVIDIA GPU through CUDA. (Tensor
+// views are host memory whatever the device.)
+#define RV_DEVICE_CUDA 1
+
 // Plugin kind: an explorer (intrinsic reward for reward-free pre-training).
 #define RV_KIND_EXPLORER 1
 
@@ -181,6 +185,12 @@ typedef struct rv_explorer_dims_t {
   uint32_t obs_width;
   // See `obs_channels`.
   uint32_t obs_state_dim;
+  // Where the host's networks run, `RV_DEVICE_CPU` or `RV_DEVICE_CUDA`: a hint for where the
+  // plugin trains its own (its inputs and outputs stay host memory whichever it picks).
+  // Appended to ABI v1: a host whose `struct_size` ends before it means the CPU.
+  uint32_t device;
+  // The GPU's ordinal for `RV_DEVICE_CUDA` (0 otherwise).
+  uint32_t device_ordinal;
 } rv_explorer_dims_t;
 
 // A borrowed, dense, row-major tensor view. Ownership: the data belongs to whoever made the view

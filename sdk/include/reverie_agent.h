@@ -68,6 +68,10 @@ typedef struct rv_agent_options_t {
   double budget_ms;
   // Plugin folders, ':'-separated, searched before REVERIE_PLUGIN_PATH; NULL: none.
   const char *plugin_path;
+  // Where the networks run: "cpu", "cuda" or "cuda:N" (a libreverie_c built with the `cuda`
+  // feature); NULL: the CPU. Appended to the first layout, whose 56-byte struct is still
+  // taken (read with `device` NULL).
+  const char *device;
 } rv_agent_options_t;
 
 // An open agent: a generation-checked handle, `(generation << 32) | slot`; 0 is never valid.

@@ -48,6 +48,9 @@ pub const RV_DTYPE_F32: u32 = 1;
 pub const RV_DTYPE_U8: u32 = 2;
 /// Device of a tensor view: host memory. Other values are reserved.
 pub const RV_DEVICE_CPU: u32 = 0;
+/// `rv_explorer_dims_t.device`: the host's networks run on an NVIDIA GPU through CUDA. (Tensor
+/// views are host memory whatever the device.)
+pub const RV_DEVICE_CUDA: u32 = 1;
 
 /// Plugin kind: an explorer (intrinsic reward for reward-free pre-training).
 pub const RV_KIND_EXPLORER: u32 = 1;
@@ -267,6 +270,12 @@ pub struct RvExplorerDims {
     pub obs_width: u32,
     /// See `obs_channels`.
     pub obs_state_dim: u32,
+    /// Where the host's networks run, `RV_DEVICE_CPU` or `RV_DEVICE_CUDA`: a hint for where the
+    /// plugin trains its own (its inputs and outputs stay host memory whichever it picks).
+    /// Appended to ABI v1: a host whose `struct_size` ends before it means the CPU.
+    pub device: u32,
+    /// The GPU's ordinal for `RV_DEVICE_CUDA` (0 otherwise).
+    pub device_ordinal: u32,
 }
 
 /// The explorer vtable. Required: `create`, `destroy`, `last_error`, `train`. The rest are optional
@@ -584,9 +593,9 @@ mod layout {
         name @ 32, description @ 40, input_count @ 48, inputs @ 56, vtable @ 64);
     assert_layout!(RvPluginEntry, 32, struct_size @ 0, abi_version @ 4, sdk_version @ 8,
         plugin_count @ 16, plugins @ 24);
-    assert_layout!(RvExplorerDims, 48, struct_size @ 0, feat_dim @ 4, deter_dim @ 8, stoch_dim @ 12,
+    assert_layout!(RvExplorerDims, 56, struct_size @ 0, feat_dim @ 4, deter_dim @ 8, stoch_dim @ 12,
         embed_dim @ 16, action_dim @ 20, seed @ 24, obs_channels @ 32, obs_height @ 36,
-        obs_width @ 40, obs_state_dim @ 44);
+        obs_width @ 40, obs_state_dim @ 44, device @ 48, device_ordinal @ 52);
     assert_layout!(RvExplorerVtable, 104, struct_size @ 0, create @ 8, destroy @ 16, last_error @ 24,
         train @ 32, relabel @ 40, reward @ 48, reward_vjp @ 56, context_dim @ 64, sample_context @ 72,
         save @ 80, load @ 88, regress_context @ 96);

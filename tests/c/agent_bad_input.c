@@ -10,6 +10,7 @@
  * the others are agent.safetensors paths made by tests/capi.rs.
  */
 #include <math.h>
+#include <stddef.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -17,8 +18,10 @@
 #include "reverie.h"
 #include "reverie_agent.h"
 
-/* The layouts version 1 froze (runtime/capi/src/lib.rs asserts the same on the Rust side). */
-_Static_assert(sizeof(rv_agent_options_t) == 56, "rv_agent_options_t layout");
+/* The layouts version 1 froze, with `device` appended to the options since
+ * (runtime/capi/src/lib.rs asserts the same on the Rust side). */
+_Static_assert(sizeof(rv_agent_options_t) == 64, "rv_agent_options_t layout");
+_Static_assert(offsetof(rv_agent_options_t, device) == 56, "rv_agent_options_t.device");
 _Static_assert(sizeof(rv_agent_obs_t) == 40, "rv_agent_obs_t layout");
 _Static_assert(sizeof(rv_agent_spec_t) == 40, "rv_agent_spec_t layout");
 
@@ -118,7 +121,24 @@ static void open_cases(char **argv) {
   o.budget_ms = -1.0;
   check("open_negative_budget", rv_agent_open(good, &o, &h, err, sizeof err),
         RV_ERR_INVALID_ARGUMENT, 0, "budget_ms", NULL);
+  rv_agent_options_default(&o);
+  o.device = "gpu";
+  check("open_malformed_device", rv_agent_open(good, &o, &h, err, sizeof err),
+        RV_ERR_INVALID_ARGUMENT, 0, "device `gpu`", "expected cpu, cuda or cuda:N");
+  /* This test runs against the default (CPU-only) build. */
+  rv_agent_options_default(&o);
+  o.device = "cuda:0";
+  check("open_cuda_without_the_feature", rv_agent_open(good, &o, &h, err, sizeof err),
+        RV_ERR_INVALID_ARGUMENT, 0, "device cuda:0", "--features cuda");
   truth("open_failures_leave_out", h == 777, "a failed open wrote *out");
+  /* A caller built against the first layout stamps 56 bytes, before `device`: what lies after
+   * them is never read. */
+  rv_agent_options_default(&o);
+  o.struct_size = 56;
+  o.device = "gpu";
+  check("open_version_1_options", rv_agent_open(good, &o, &h, err, sizeof err), RV_OK, 0, NULL,
+        NULL);
+  rv_agent_close(h);
 }
 
 static void state_agent_cases(const char *run) {

@@ -66,6 +66,10 @@ pub struct RvAgentOptions {
     pub budget_ms: f64,
     /// Plugin folders, ':'-separated, searched before REVERIE_PLUGIN_PATH; NULL: none.
     pub plugin_path: *const c_char,
+    /// Where the networks run: "cpu", "cuda" or "cuda:N" (a libreverie_c built with the `cuda`
+    /// feature); NULL: the CPU. Appended to the first layout, whose 56-byte struct is still
+    /// taken (read with `device` NULL).
+    pub device: *const c_char,
 }
 
 /// One step's observations, caller-owned, read during the call only. Give the part the agent's
@@ -109,13 +113,18 @@ pub struct RvAgentSpec {
     pub frames: u64,
 }
 
-/// Layouts frozen in version 1 (tests/c/agent_bad_input.c checks the C compiler's against them).
+/// `sizeof(rv_agent_options_t)` in the first layout, before `device` was appended.
+const OPTIONS_V1_SIZE: usize = 56;
+
+/// Layouts frozen in version 1, with `device` appended to the options since (tests/c/
+/// agent_bad_input.c checks the C compiler's against them).
 mod layout {
-    use super::{RvAgentObs, RvAgentOptions, RvAgentSpec};
+    use super::{RvAgentObs, RvAgentOptions, RvAgentSpec, OPTIONS_V1_SIZE};
     use core::mem::{offset_of, size_of};
-    const _: () = assert!(size_of::<RvAgentOptions>() == 56);
+    const _: () = assert!(size_of::<RvAgentOptions>() == 64);
     const _: () = assert!(offset_of!(RvAgentOptions, budget_ms) == 40);
     const _: () = assert!(offset_of!(RvAgentOptions, plugin_path) == 48);
+    const _: () = assert!(offset_of!(RvAgentOptions, device) == OPTIONS_V1_SIZE);
     const _: () = assert!(size_of::<RvAgentObs>() == 40);
     const _: () = assert!(offset_of!(RvAgentObs, state_len) == 32);
     const _: () = assert!(size_of::<RvAgentSpec>() == 40);
@@ -529,14 +538,42 @@ unsafe fn options_from_c(o: *const RvAgentOptions) -> Result<AgentOptions, Failu
     if o.is_null() {
         return Ok(AgentOptions::default());
     }
-    // SAFETY: non-NULL; read_stamped checks the stamp before reading the whole struct.
-    let o = unsafe { read_stamped(o, F, "options") }?;
+    // SAFETY: non-NULL; a stamped struct begins with its u32 struct_size.
+    let o = if unsafe { o.cast::<u32>().read_unaligned() } as usize == OPTIONS_V1_SIZE {
+        let mut whole = RvAgentOptions {
+            struct_size: OPTIONS_V1_SIZE as u32,
+            batch: 0,
+            planner: core::ptr::null(),
+            planner_config: core::ptr::null(),
+            seed: 0,
+            threads: 0,
+            explore: 0,
+            budget_ms: 0.0,
+            plugin_path: core::ptr::null(),
+            device: core::ptr::null(),
+        };
+        // SAFETY: the stamp says the caller's struct is the first layout, the first 56 bytes of
+        // this one (mod layout); `device` stays NULL.
+        unsafe {
+            core::ptr::copy_nonoverlapping(
+                o.cast::<u8>(),
+                (&mut whole as *mut RvAgentOptions).cast::<u8>(),
+                OPTIONS_V1_SIZE,
+            )
+        };
+        whole
+    } else {
+        // SAFETY: non-NULL; read_stamped checks the stamp before reading the whole struct.
+        unsafe { read_stamped(o, F, "options") }?
+    };
     // SAFETY: NULL or NUL-terminated, as the header requires of every string.
     let planner = unsafe { c_str(o.planner, F, "options->planner") }?;
     // SAFETY: as planner.
     let planner_config = unsafe { c_str(o.planner_config, F, "options->planner_config") }?;
     // SAFETY: as planner.
     let plugin_path = unsafe { c_str(o.plugin_path, F, "options->plugin_path") }?;
+    // SAFETY: as planner.
+    let device = unsafe { c_str(o.device, F, "options->device") }?;
     Ok(AgentOptions {
         planner: planner.map(str::to_owned),
         planner_config: planner_config.map(str::to_owned),
@@ -553,6 +590,7 @@ unsafe fn options_from_c(o: *const RvAgentOptions) -> Result<AgentOptions, Failu
                     .collect()
             })
             .unwrap_or_default(),
+        device: device.unwrap_or("cpu").to_owned(),
     })
 }
 
@@ -575,6 +613,7 @@ pub unsafe extern "C" fn rv_agent_options_default(out: *mut RvAgentOptions) -> R
             explore: u32::from(d.explore),
             budget_ms: d.budget_ms.unwrap_or(0.0),
             plugin_path: core::ptr::null(),
+            device: core::ptr::null(),
         };
         // SAFETY: non-NULL; the caller owns an rv_agent_options_t there (header).
         unsafe { out.write_unaligned(o) };

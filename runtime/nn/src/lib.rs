@@ -6,6 +6,7 @@
 //! normalisers, the distributions DreamerV2 needs, and a seeded RNG (candle's CPU RNG cannot be
 //! seeded).
 
+pub mod device;
 pub mod dist;
 pub mod kernels;
 pub mod layers;

@@ -187,10 +187,11 @@ impl Adam {
                 if x.dims() != var.dims() {
                     candle_core::bail!("{key}: shape {:?} vs {:?}", x.dims(), var.dims());
                 }
+                let x = x.copy()?.to_device(var.device())?;
                 if slot == 0 {
-                    self.m[i] = x.copy()?;
+                    self.m[i] = x;
                 } else {
-                    self.v[i] = x.copy()?;
+                    self.v[i] = x;
                 }
             }
         }

@@ -77,8 +77,9 @@ impl ParamStore {
             .collect()
     }
 
-    /// Overwrites every parameter from `tensors` (in place). Every name must be present with the
-    /// right shape; extra names under `prefix` are an error, others are ignored.
+    /// Overwrites every parameter from `tensors` (in place), moving each onto the parameter's
+    /// device. Every name must be present with the right shape; extra names under `prefix` are an
+    /// error, others are ignored.
     pub fn load_from(&self, tensors: &HashMap<String, Tensor>, prefix: &str) -> Result<()> {
         for (name, var) in &self.vars {
             let key = format!("{prefix}{name}");
@@ -95,7 +96,7 @@ impl ParamStore {
             if t.dtype() != DType::F32 {
                 candle_core::bail!("tensor {key}: dtype {:?}, f32 expected", t.dtype());
             }
-            var.set(t)?;
+            var.set(&t.to_device(var.device())?)?;
         }
         for key in tensors.keys() {
             if let Some(rest) = key.strip_prefix(prefix) {
@@ -131,7 +132,7 @@ impl ParamStore {
                     var.dims()
                 );
             }
-            var.set(t)?;
+            var.set(&t.to_device(var.device())?)?;
             n += 1;
         }
         Ok(n)

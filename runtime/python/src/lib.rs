@@ -273,10 +273,12 @@ impl PyAgent {
     /// newest checkpoint). `planner`: "actor", "dyna_mpc", "mppi" or a plugin id (default: the
     /// checkpoint's fine-tuning planner, else the actor); `planner_config`: TOML; `threads`: 0
     /// runs on the caller's thread; `budget_ms`: the anytime planning budget per step; `batch`:
-    /// environments served (`step_batch`); `explore`: sample as training does.
+    /// environments served (`step_batch`); `explore`: sample as training does; `device`: "cpu",
+    /// "cuda" or "cuda:N" (a build with the `cuda` feature).
     #[staticmethod]
     #[pyo3(signature = (checkpoint, *, planner=None, planner_config=None, seed=0, threads=0,
-                        budget_ms=None, batch=1, explore=false, plugin_path=Vec::new()))]
+                        budget_ms=None, batch=1, explore=false, plugin_path=Vec::new(),
+                        device="cpu".to_string()))]
     #[allow(clippy::too_many_arguments)]
     fn open(
         py: Python<'_>,
@@ -289,6 +291,7 @@ impl PyAgent {
         batch: usize,
         explore: bool,
         plugin_path: Vec<PathBuf>,
+        device: String,
     ) -> PyResult<Self> {
         let options = AgentOptions {
             planner,
@@ -299,6 +302,7 @@ impl PyAgent {
             batch,
             explore,
             plugin_path: plugin_path.clone(),
+            device,
         };
         let agent = py
             .detach(|| reverie::Agent::open(&checkpoint, options))

@@ -35,6 +35,9 @@ pub(super) enum AgentCommand {
         /// the env's).
         #[arg(long)]
         max_steps: Option<u64>,
+        /// Where the networks run: cpu, cuda or cuda:N (a build with `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
 }
 
@@ -47,6 +50,7 @@ pub(super) fn run(cli: &Cli, cmd: &AgentCommand) -> Result<()> {
         budget_ms,
         seed,
         max_steps,
+        device,
     } = cmd;
     for p in planner {
         let opts = AgentOptions {
@@ -55,6 +59,7 @@ pub(super) fn run(cli: &Cli, cmd: &AgentCommand) -> Result<()> {
             seed: *seed,
             budget_ms: *budget_ms,
             plugin_path: cli.plugin_path.clone(),
+            device: device.clone(),
             ..Default::default()
         };
         let mut agent = Agent::open(checkpoint, opts)?;

@@ -132,6 +132,8 @@ pub(crate) const CHECK_DIMS: RvExplorerDims = RvExplorerDims {
     obs_height: 64,
     obs_width: 64,
     obs_state_dim: 0,
+    device: RV_DEVICE_CPU,
+    device_ordinal: 0,
 };
 
 fn check_instance(d: &Descriptor, config: &str) -> anyhow::Result<String> {

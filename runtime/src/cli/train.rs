@@ -46,6 +46,10 @@ pub(super) struct TrainArgs {
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
+    /// Where the networks train and act: cpu, cuda or cuda:N (a build with `--features cuda`).
+    /// Not stored in the run: it may resume on another device.
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 #[derive(Args, Debug)]
@@ -292,6 +296,9 @@ pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
 
 /// Starts or resumes the run in `dir` and trains it to its frames.
 fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) -> Result<()> {
+    // Before anything in the run folder is written.
+    let device =
+        reverie_nn::device::parse(&a.device).map_err(|e| anyhow::anyhow!("--device: {e}"))?;
     if a.resume {
         // The stored config rules a resumed run; a flag that would change it is refused, not dropped.
         let stored = Trainer::checkpoint_config(&dir)?;
@@ -344,6 +351,7 @@ fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) 
     let opts = RunOptions {
         dir: dir.clone(),
         progress: !a.quiet,
+        device,
     };
     let mut t = Trainer::new(cfg, registry, &opts)?;
     if a.resume {

@@ -361,7 +361,11 @@ impl Dreamer {
         let b = self.cfg.behavior.clone();
         let mut source = source;
         let context = match source.as_mut() {
-            Some(s) => s.contexts(start.deter.dim(0)?).map_err(plugin_err)?,
+            Some(s) => s
+                .contexts(start.deter.dim(0)?)
+                .map_err(plugin_err)?
+                .map(|c| c.to_device(&self.dev))
+                .transpose()?,
             None => None,
         };
         if context.as_ref().map_or(0, |c| c.dim(1).unwrap_or(0)) != b.context_dim {
@@ -524,11 +528,22 @@ impl Dreamer {
         })
     }
 
-    /// The state before the first `act`: the host engine's unless `REVERIE_KERNELS=0` (or the
-    /// heads take a context that is not fixed).
+    /// The device the networks run on.
+    pub fn device(&self) -> &Device {
+        &self.dev
+    }
+
+    /// Whether acting and planning can run on the host engines ([`ActNet`], [`ImagineNet`]):
+    /// on the CPU unless `REVERIE_KERNELS=0`. On a GPU they run on candle's ops.
+    pub fn has_host_engines(&self) -> bool {
+        kernels::enabled() && self.dev.is_cpu()
+    }
+
+    /// The state before the first `act`: the host engine's where [`Self::has_host_engines`]
+    /// (and the heads take no context or a fixed one), else the candle path's.
     pub fn initial_act_state(&mut self) -> Result<ActState> {
         let fixed = self.cfg.behavior.context_dim == 0 || self.host_context.is_some();
-        if kernels::enabled() && fixed {
+        if self.has_host_engines() && fixed {
             self.initial_act_state_host()
         } else {
             self.initial_act_state_candle()

@@ -11,11 +11,12 @@
 //! * `RV_CAP_RANDOM_ACTIONS` (the random baseline) acts uniformly and trains only the world model.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{Tensor, D};
+use candle_core::{Device, DeviceLocation, Tensor, D};
 use reverie_sdk::author::{TensorData, TensorRef};
 use reverie_sdk::{
     RvExplorerDims, RV_CAP_CONTEXT, RV_CAP_RANDOM_ACTIONS, RV_CAP_REGRESS_CONTEXT, RV_CAP_RELABEL,
-    RV_CAP_REWARD, RV_CAP_REWARD_VJP, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES,
+    RV_CAP_REWARD, RV_CAP_REWARD_VJP, RV_CAP_STATE, RV_CAP_SUCCESSOR_FEATURES, RV_DEVICE_CPU,
+    RV_DEVICE_CUDA,
 };
 
 use super::dreamer::ImaginedReward;
@@ -112,9 +113,15 @@ pub struct ExplorerHost {
 }
 
 impl ExplorerHost {
-    /// Creates the explorer for a world model, checking that the host can give every input it
-    /// declares in the calls its capabilities imply.
-    pub fn new(desc: Descriptor, config_toml: &str, wm: &WorldModel, seed: u64) -> Result<Self> {
+    /// Creates the explorer for a world model on `dev` (the plugin's device hint), checking that
+    /// the host can give every input it declares in the calls its capabilities imply.
+    pub fn new(
+        desc: Descriptor,
+        config_toml: &str,
+        wm: &WorldModel,
+        seed: u64,
+        dev: &Device,
+    ) -> Result<Self> {
         let f = desc.flags;
         if f & (RV_CAP_RELABEL | RV_CAP_REWARD | RV_CAP_RANDOM_ACTIONS) == 0 {
             bail!(
@@ -167,8 +174,14 @@ impl ExplorerHost {
             } => (channels as u32, height as u32, width as u32, 0),
             ObsSpace::State { dim } => (0, 0, 0, dim as u32),
         };
+        let (device, device_ordinal) = match dev.location() {
+            DeviceLocation::Cuda { gpu_id } => (RV_DEVICE_CUDA, gpu_id as u32),
+            _ => (RV_DEVICE_CPU, 0),
+        };
         let dims = RvExplorerDims {
             struct_size: 0,
+            device,
+            device_ordinal,
             obs_channels,
             obs_height,
             obs_width,

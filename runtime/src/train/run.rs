@@ -102,6 +102,9 @@ pub struct TrainState {
 pub struct RunOptions {
     pub dir: PathBuf,
     pub progress: bool,
+    /// Where the networks train and act. Not part of the run's config: a run may resume on
+    /// another device, and its checkpoints open on any.
+    pub device: Device,
 }
 
 pub struct Trainer {
@@ -278,7 +281,7 @@ fn skill_explorer(
         );
     }
     let config = snap.explore.map(|e| e.config).unwrap_or_default();
-    let mut x = ExplorerHost::new(desc, &config, &agent.wm, seed)
+    let mut x = ExplorerHost::new(desc, &config, &agent.wm, seed, agent.device())
         .with_context(|| format!("creating explorer {id}"))?;
     let state = checkpoint::load(&dir.join(checkpoint::STATE_FILE))?;
     if let Some(blob) = state.tensors.get("explorer_state") {
@@ -349,7 +352,7 @@ impl Trainer {
         let space = obs_space(&cfg, &env)?;
         let action_dim = env.spec().action_dim as usize;
         let action_repeat = env.spec().action_repeat.max(1) as u64;
-        let dev = Device::Cpu;
+        let dev = opts.device.clone();
         let mut cfg = cfg;
         let mut rng = Rng::new(cfg.train.seed);
         let rng_start = rng.state();
@@ -375,7 +378,7 @@ impl Trainer {
             (Some(e), None) => {
                 let desc = explore::resolve(&registry, &e.id)?;
                 let seed = cfg.train.seed ^ 0xE8_9105E5;
-                let host = ExplorerHost::new(desc, &e.config, &agent.wm, seed)
+                let host = ExplorerHost::new(desc, &e.config, &agent.wm, seed, &dev)
                     .with_context(|| format!("creating explorer {}", e.id))?;
                 Phase::Pretrain(Box::new(host))
             }
@@ -521,13 +524,13 @@ impl Trainer {
         let (mut tensors, counters) = self.agent.training_state()?;
         if let Ok(blob) = self.env.save() {
             let n = blob.len();
-            tensors.push(("env_state".into(), Tensor::from_vec(blob, n, &self.dev)?));
+            tensors.push(("env_state".into(), Tensor::from_vec(blob, n, &Device::Cpu)?));
         }
         if let Some(blob) = self.planner.as_ref().and_then(|p| p.save().ok()) {
             let n = blob.len();
             tensors.push((
                 "planner_state".into(),
-                Tensor::from_vec(blob, n, &self.dev)?,
+                Tensor::from_vec(blob, n, &Device::Cpu)?,
             ));
         }
         if let Some(skill) = &self.st.skill {
@@ -542,7 +545,7 @@ impl Trainer {
                 let n = blob.len();
                 tensors.push((
                     "explorer_state".into(),
-                    Tensor::from_vec(blob, n, &self.dev)?,
+                    Tensor::from_vec(blob, n, &Device::Cpu)?,
                 ));
             }
         }

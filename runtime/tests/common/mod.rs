@@ -10,6 +10,18 @@ use reverie::model::{Batch, ObsSpace};
 use reverie::train::dreamer::{AgentConfig, Dreamer};
 use reverie_nn::{GivenNoise, Rng};
 
+/// The device the fixture tests run on: `REVERIE_TEST_DEVICE` (cpu, cuda, cuda:N; CUDA needs
+/// `--features reverie/cuda`), default the CPU. On a GPU machine:
+/// `REVERIE_TEST_DEVICE=cuda cargo test --release --features reverie/cuda --test reference_fixtures`.
+pub fn device() -> Device {
+    match std::env::var("REVERIE_TEST_DEVICE") {
+        Ok(s) => {
+            reverie_nn::device::parse(&s).unwrap_or_else(|e| panic!("REVERIE_TEST_DEVICE: {e}"))
+        }
+        Err(_) => Device::Cpu,
+    }
+}
+
 pub struct Fixture {
     pub t: HashMap<String, Tensor>,
     pub meta: HashMap<String, String>,
@@ -17,13 +29,18 @@ pub struct Fixture {
 
 impl Fixture {
     pub fn load(name: &str) -> Fixture {
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/fixtures")
-            .join(name);
+        // The crate's folder where it was built; else from the repository root (a test binary
+        // carried to a GPU machine runs there).
+        let dir = [env!("CARGO_MANIFEST_DIR"), "runtime"]
+            .map(|d| PathBuf::from(d).join("tests/fixtures"))
+            .into_iter()
+            .find(|d| d.is_dir())
+            .unwrap_or_else(|| panic!("no runtime/tests/fixtures here or where this was built"));
+        let path = dir.join(name);
         let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let (_, md) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
         let meta = md.metadata().clone().unwrap_or_default();
-        let t = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+        let t = candle_core::safetensors::load_buffer(&bytes, &device()).unwrap();
         Fixture { t, meta }
     }
 
@@ -54,7 +71,7 @@ impl Fixture {
     pub fn agent_with(&self, cfg: &AgentConfig, rng: &mut Rng) -> Dreamer {
         let obs: ObsSpace = serde_json::from_str(&self.meta["obs_space"]).unwrap();
         let a: usize = self.meta["action_dim"].parse().unwrap();
-        Dreamer::new(cfg, &obs, a, rng, &Device::Cpu).unwrap()
+        Dreamer::new(cfg, &obs, a, rng, &device()).unwrap()
     }
 
     /// The agent with the fixture's weights.

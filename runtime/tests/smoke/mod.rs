@@ -37,6 +37,7 @@ pub fn trainer(preset: &str, frames: u64, dir: &Path) -> (Trainer, Config) {
     let opts = RunOptions {
         dir: dir.to_path_buf(),
         progress: false,
+        device: candle_core::Device::Cpu,
     };
     (Trainer::new(cfg.clone(), registry, &opts).unwrap(), cfg)
 }

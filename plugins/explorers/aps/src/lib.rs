@@ -21,8 +21,9 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::pbe::Pbe;
 use reverie_explorer_common::{
-    check_context_out, check_out, decode_state, encode_state, insert_orthogonal, insert_zeros,
-    internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
+    check_context_out, check_out, decode_state, device, encode_state, insert_orthogonal,
+    insert_zeros, internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec,
+    Seq, TrainNet,
 };
 use reverie_nn::norm::RunningMeanStd;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -136,7 +137,7 @@ pub struct Aps {
 
 impl Aps {
     /// φ for `feat_dim` features with `cfg`, initialised from `seed`.
-    pub fn new(cfg: ApsConfig, feat_dim: usize, seed: u64) -> PluginResult<Self> {
+    pub fn new(cfg: ApsConfig, feat_dim: usize, seed: u64, dev: Device) -> PluginResult<Self> {
         if cfg.skill_dim == 0 {
             return Err(PluginError::config(
                 "aps config: `skill_dim` must be at least 1",
@@ -163,15 +164,14 @@ impl Aps {
         }
         let (f, k) = (feat_dim, cfg.skill_dim);
         let h = cfg.hidden.unwrap_or(f);
-        let dev = Device::Cpu;
         let mut rng = Rng::new(seed);
         let mut store = ParamStore::new();
-        insert_orthogonal(&mut store, &mut rng, "fc1.weight", &[f, h], 1.0)?;
-        insert_zeros(&mut store, "fc1.bias", &[h])?;
-        insert_orthogonal(&mut store, &mut rng, "fc2.weight", &[h, h], 1.0)?;
-        insert_zeros(&mut store, "fc2.bias", &[h])?;
-        insert_orthogonal(&mut store, &mut rng, "fc3.weight", &[h, k], 1.0)?;
-        insert_zeros(&mut store, "fc3.bias", &[k])?;
+        insert_orthogonal(&mut store, &dev, &mut rng, "fc1.weight", &[f, h], 1.0)?;
+        insert_zeros(&mut store, &dev, "fc1.bias", &[h])?;
+        insert_orthogonal(&mut store, &dev, &mut rng, "fc2.weight", &[h, h], 1.0)?;
+        insert_zeros(&mut store, &dev, "fc2.bias", &[h])?;
+        insert_orthogonal(&mut store, &dev, &mut rng, "fc3.weight", &[h, k], 1.0)?;
+        insert_zeros(&mut store, &dev, "fc3.bias", &[k])?;
         let err = internal("aps init");
         let phi =
             Phi::new(&mut Vb::trainable(&mut store, &mut rng, &dev), f, h, k).map_err(&err)?;
@@ -348,7 +348,7 @@ impl Explorer for Aps {
 
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self> {
         let cfg: ApsConfig = parse_config(config_toml, "aps")?;
-        Aps::new(cfg, dims.feat_dim as usize, dims.seed)
+        Aps::new(cfg, dims.feat_dim as usize, dims.seed, device(dims)?)
     }
 
     fn train(&mut self, inputs: &Inputs<'_>) -> PluginResult<Vec<(String, f64)>> {

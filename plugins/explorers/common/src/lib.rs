@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor, Var};
 use reverie_nn::optim::StepInfo;
 use reverie_nn::{Adam, AdamConfig, ParamStore, Rng};
 use reverie_sdk::author::{Inputs, OutTensor};
-use reverie_sdk::{PluginError, PluginResult};
+use reverie_sdk::{PluginError, PluginResult, RvExplorerDims, RV_DEVICE_CPU, RV_DEVICE_CUDA};
 use serde::de::DeserializeOwned;
 
 pub mod knn;
@@ -33,6 +33,35 @@ pub fn parse_config<T: DeserializeOwned>(config_toml: &str, plugin: &str) -> Plu
 /// Maps a candle error inside the plugin's own tensor code to `RV_ERR_INTERNAL`, prefixed by `what`.
 pub fn internal(what: &str) -> impl Fn(candle_core::Error) -> PluginError + '_ {
     move |e| PluginError::new(reverie_sdk::RV_ERR_INTERNAL, format!("{what}: {e}"))
+}
+
+/// Where the plugin trains its networks: the host's device hint (`dims.device`) when this
+/// plugin is built with its `cuda` feature, else the CPU (a CPU build serves a GPU host too; its
+/// inputs and outputs are host memory either way).
+pub fn device(dims: &RvExplorerDims) -> PluginResult<Device> {
+    match dims.device {
+        RV_DEVICE_CPU => Ok(Device::Cpu),
+        RV_DEVICE_CUDA => cuda(dims.device_ordinal as usize),
+        d => Err(PluginError::invalid(format!(
+            "dims.device is {d}: expected RV_DEVICE_CPU ({RV_DEVICE_CPU}) or RV_DEVICE_CUDA \
+             ({RV_DEVICE_CUDA})"
+        ))),
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn cuda(ordinal: usize) -> PluginResult<Device> {
+    Device::new_cuda(ordinal).map_err(|e| {
+        PluginError::new(
+            reverie_sdk::RV_ERR_INTERNAL,
+            format!("dims.device: CUDA GPU {ordinal}: {e}"),
+        )
+    })
+}
+
+#[cfg(not(feature = "cuda"))]
+fn cuda(_ordinal: usize) -> PluginResult<Device> {
+    Ok(Device::Cpu)
 }
 
 /// A checked `[B, T, ...]` (or `[N, T, ...]`) f32 input.
@@ -479,6 +508,7 @@ pub fn orthogonal(rng: &mut Rng, rows: usize, cols: usize, gain: f32) -> Vec<f32
 /// `shape[0] × rest` (torch's flattening of a conv weight `(out, in, k, k)`).
 pub fn insert_orthogonal(
     store: &mut ParamStore,
+    dev: &Device,
     rng: &mut Rng,
     name: &str,
     shape: &[usize],
@@ -487,16 +517,20 @@ pub fn insert_orthogonal(
     let rows = shape[0];
     let cols: usize = shape[1..].iter().product();
     let data = orthogonal(rng, rows, cols, gain);
-    let t = Tensor::from_vec(data, shape, &Device::Cpu).map_err(internal("init"))?;
+    let t = Tensor::from_vec(data, shape, dev).map_err(internal("init"))?;
     store
         .insert(name, Var::from_tensor(&t).map_err(internal("init"))?)
         .map_err(internal("init"))
 }
 
 /// Inserts a zero-filled variable (the reference's `weight_init` biases).
-pub fn insert_zeros(store: &mut ParamStore, name: &str, shape: &[usize]) -> PluginResult<()> {
-    let t =
-        Tensor::zeros(shape, candle_core::DType::F32, &Device::Cpu).map_err(internal("init"))?;
+pub fn insert_zeros(
+    store: &mut ParamStore,
+    dev: &Device,
+    name: &str,
+    shape: &[usize],
+) -> PluginResult<()> {
+    let t = Tensor::zeros(shape, candle_core::DType::F32, dev).map_err(internal("init"))?;
     store
         .insert(name, Var::from_tensor(&t).map_err(internal("init"))?)
         .map_err(internal("init"))
@@ -580,6 +614,18 @@ pub fn to_vec(t: &Tensor) -> PluginResult<Vec<f32>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_device_hint_is_the_cpu_or_cuda_and_a_cpu_build_trains_on_the_cpu() {
+        let mut dims = RvExplorerDims::default();
+        assert!(device(&dims).unwrap().is_cpu());
+        dims.device = RV_DEVICE_CUDA;
+        #[cfg(not(feature = "cuda"))]
+        assert!(device(&dims).unwrap().is_cpu());
+        dims.device = 7;
+        let e = device(&dims).unwrap_err();
+        assert!(e.message.contains("dims.device is 7"), "{}", e.message);
+    }
 
     #[test]
     fn orthogonal_is_orthonormal_along_the_small_side() {

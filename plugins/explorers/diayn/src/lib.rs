@@ -15,9 +15,9 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, Var, D};
 use reverie_explorer_common::{
-    check_context_out, check_out, decode_state, encode_state, grad_reward, insert_orthogonal,
-    insert_zeros, internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec,
-    vjp_output, Seq, TrainNet,
+    check_context_out, check_out, decode_state, device, encode_state, grad_reward,
+    insert_orthogonal, insert_zeros, internal, parse_config, regress_inputs, rng_meta, same_lead,
+    seq_input, to_vec, vjp_output, Seq, TrainNet,
 };
 use reverie_nn::layers::log_softmax;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -111,7 +111,7 @@ pub struct Diayn {
 
 impl Diayn {
     /// A discriminator for `feat_dim` features with `cfg`, initialised from `seed`.
-    pub fn new(cfg: DiaynConfig, feat_dim: usize, seed: u64) -> PluginResult<Self> {
+    pub fn new(cfg: DiaynConfig, feat_dim: usize, seed: u64, dev: Device) -> PluginResult<Self> {
         if cfg.skill_dim < 2 {
             return Err(PluginError::config(format!(
                 "diayn config: `skill_dim` = {} must be at least 2 (one skill has nothing to \
@@ -135,15 +135,14 @@ impl Diayn {
         }
         let (f, k) = (feat_dim, cfg.skill_dim);
         let h = cfg.hidden.unwrap_or(f);
-        let dev = Device::Cpu;
         let mut rng = Rng::new(seed);
         let mut store = ParamStore::new();
-        insert_orthogonal(&mut store, &mut rng, "fc1.weight", &[f, h], 1.0)?;
-        insert_zeros(&mut store, "fc1.bias", &[h])?;
-        insert_orthogonal(&mut store, &mut rng, "fc2.weight", &[h, h], 1.0)?;
-        insert_zeros(&mut store, "fc2.bias", &[h])?;
-        insert_orthogonal(&mut store, &mut rng, "fc3.weight", &[h, k], 1.0)?;
-        insert_zeros(&mut store, "fc3.bias", &[k])?;
+        insert_orthogonal(&mut store, &dev, &mut rng, "fc1.weight", &[f, h], 1.0)?;
+        insert_zeros(&mut store, &dev, "fc1.bias", &[h])?;
+        insert_orthogonal(&mut store, &dev, &mut rng, "fc2.weight", &[h, h], 1.0)?;
+        insert_zeros(&mut store, &dev, "fc2.bias", &[h])?;
+        insert_orthogonal(&mut store, &dev, &mut rng, "fc3.weight", &[h, k], 1.0)?;
+        insert_zeros(&mut store, &dev, "fc3.bias", &[k])?;
         let err = internal("diayn init");
         let disc =
             Disc::new(&mut Vb::trainable(&mut store, &mut rng, &dev), f, h, k).map_err(&err)?;
@@ -271,7 +270,7 @@ impl Explorer for Diayn {
 
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self> {
         let cfg: DiaynConfig = parse_config(config_toml, "diayn")?;
-        Diayn::new(cfg, dims.feat_dim as usize, dims.seed)
+        Diayn::new(cfg, dims.feat_dim as usize, dims.seed, device(dims)?)
     }
 
     fn train(&mut self, inputs: &Inputs<'_>) -> PluginResult<Vec<(String, f64)>> {

@@ -12,7 +12,7 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, Var};
 use reverie_explorer_common::{
-    check_out, decode_state, encode_state, grad_reward, internal, parse_config, rng_meta,
+    check_out, decode_state, device, encode_state, grad_reward, internal, parse_config, rng_meta,
     same_lead, seq_input, to_vec, vjp_output, TrainNet,
 };
 use reverie_nn::{AdamConfig, Mlp, ParamStore, Rng, Vb};
@@ -67,7 +67,7 @@ pub struct Lbs {
 
 impl Lbs {
     /// A predictor for `feat_dim` features with `cfg`, initialised from `seed`.
-    pub fn new(cfg: LbsConfig, feat_dim: usize, seed: u64) -> PluginResult<Self> {
+    pub fn new(cfg: LbsConfig, feat_dim: usize, seed: u64, dev: Device) -> PluginResult<Self> {
         if cfg.units == 0 && cfg.layers > 0 {
             return Err(PluginError::config(
                 "lbs config: `units` must be at least 1 when `layers` > 0",
@@ -76,7 +76,6 @@ impl Lbs {
         if feat_dim == 0 {
             return Err(PluginError::invalid("lbs: dims.feat_dim is 0"));
         }
-        let dev = Device::Cpu;
         let mut rng = Rng::new(seed);
         let mut store = ParamStore::new();
         let mlp = Mlp::new(
@@ -151,7 +150,7 @@ impl Explorer for Lbs {
 
     fn create(config_toml: &str, dims: &RvExplorerDims) -> PluginResult<Self> {
         let cfg: LbsConfig = parse_config(config_toml, "lbs")?;
-        Lbs::new(cfg, dims.feat_dim as usize, dims.seed)
+        Lbs::new(cfg, dims.feat_dim as usize, dims.seed, device(dims)?)
     }
 
     fn train(&mut self, inputs: &Inputs<'_>) -> PluginResult<Vec<(String, f64)>> {

@@ -12,7 +12,7 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, Var, D};
 use reverie_explorer_common::{
-    check_out, decode_state, encode_state, grad_reward, internal, parse_config, rng_meta,
+    check_out, decode_state, device, encode_state, grad_reward, internal, parse_config, rng_meta,
     same_lead, seq_input, to_vec, vjp_output, Seq, TrainNet,
 };
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -146,7 +146,7 @@ impl P2e {
                 "p2e config: `hidden` must be at least 1",
             ));
         }
-        let dev = Device::Cpu;
+        let dev = device(dims)?;
         let mut rng = Rng::new(dims.seed);
         let mut store = ParamStore::new();
         let err = internal("p2e init");

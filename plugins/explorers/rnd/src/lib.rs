@@ -16,7 +16,7 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::{
-    check_out, decode_state, encode_state, insert_orthogonal, insert_zeros, internal,
+    check_out, decode_state, device, encode_state, insert_orthogonal, insert_zeros, internal,
     params_to_tensors, parse_config, rng_meta, seq_input, to_vec, Seq, TrainNet,
 };
 use reverie_nn::layers::elu;
@@ -246,12 +246,12 @@ fn build(vb: &mut Vb, cfg: &RndConfig) -> candle_core::Result<Net> {
     Ok(Net { enc, head })
 }
 
-fn init_store(rng: &mut Rng, lay: &Layout) -> PluginResult<ParamStore> {
+fn init_store(rng: &mut Rng, lay: &Layout, dev: &Device) -> PluginResult<ParamStore> {
     let mut store = ParamStore::new();
     for (name, shape, gain) in lay {
         match gain {
-            Some(g) => insert_orthogonal(&mut store, rng, name, shape, *g)?,
-            None => insert_zeros(&mut store, name, shape)?,
+            Some(g) => insert_orthogonal(&mut store, dev, rng, name, shape, *g)?,
+            None => insert_zeros(&mut store, dev, name, shape)?,
         }
     }
     Ok(store)
@@ -305,7 +305,7 @@ pub struct Rnd {
 
 impl Rnd {
     /// Predictor and target for `cfg`, initialised from `seed`.
-    pub fn new(cfg: RndConfig, seed: u64) -> PluginResult<Self> {
+    pub fn new(cfg: RndConfig, seed: u64, dev: Device) -> PluginResult<Self> {
         if !(cfg.scale.is_finite() && cfg.scale >= 0.0) {
             return Err(PluginError::config(format!(
                 "rnd config: `scale` = {} must be finite and >= 0",
@@ -313,10 +313,9 @@ impl Rnd {
             )));
         }
         let lay = layout(&cfg)?;
-        let dev = Device::Cpu;
         let mut rng = Rng::new(seed);
-        let mut store = init_store(&mut rng, &lay)?;
-        let mut target_store = init_store(&mut rng, &lay)?;
+        let mut store = init_store(&mut rng, &lay, &dev)?;
+        let mut target_store = init_store(&mut rng, &lay, &dev)?;
         let err = internal("rnd init");
         let pred = build(&mut Vb::trainable(&mut store, &mut rng, &dev), &cfg).map_err(&err)?;
         let pred_view = build(&mut Vb::frozen(&mut store, &dev), &cfg).map_err(&err)?;
@@ -438,7 +437,7 @@ impl Explorer for Rnd {
             let small = cfg.obs_shape.get(1).is_some_and(|&h| h <= 32);
             cfg.cnn_kernels = if small { vec![4; 3] } else { vec![4; 4] };
         }
-        Rnd::new(cfg, dims.seed)
+        Rnd::new(cfg, dims.seed, device(dims)?)
     }
 
     fn train(&mut self, inputs: &Inputs<'_>) -> PluginResult<Vec<(String, f64)>> {
