@@ -14,6 +14,16 @@ kit=$root/target/gpu-kit
 out=${OUT:-gpu-out}
 mkdir -p "$out"
 export LD_LIBRARY_PATH="$kit/lib:$kit/plugins${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+# cuBLAS, cuBLASLt, cuRAND and NVRTC of CUDA 13 (too large to carry) come from the machine: a CUDA
+# install, or the nvidia wheels beside a CUDA torch.
+for d in /usr/local/cuda/lib64 /usr/local/cuda-13*/lib64 \
+  $(python3 -c "import nvidia, os; print(' '.join(os.path.join(p, 'cu13/lib') for p in nvidia.__path__))" 2>/dev/null); do
+  [ -e "$d/libcublas.so.13" ] && LD_LIBRARY_PATH="$LD_LIBRARY_PATH:$d"
+done
+ldd "$kit/reverie" > "$out/ldd.txt" 2>&1
+if grep -q "not found" "$out/ldd.txt"; then
+  echo "missing on this machine (the CUDA checks cannot run):"; grep "not found" "$out/ldd.txt"
+fi
 nvidia-smi > "$out/gpu.txt" 2>&1
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee -a "$out/gpu.txt"
 

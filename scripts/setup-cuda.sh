@@ -12,6 +12,9 @@
 # 13.4 is the newest CUDA that cudarc 0.19 (candle 0.11's driver bindings) knows. Then
 #   source third_party/cuda-13.4/env.sh
 # sets CUDA_HOME, PATH, LIBRARY_PATH and LD_LIBRARY_PATH for cargo (scripts/build-cuda.sh does).
+#   bash scripts/setup-cuda.sh --runtime
+# also fetches what a GPU machine needs to run the build besides its driver: cuBLAS, cuBLASLt,
+# cuRAND and NVRTC of CUDA 13 (~520 MB of wheels) into lib/.
 set -euo pipefail
 
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -20,10 +23,42 @@ cd "$root"
 CUDA=13.4.92
 CCCL=13.3.5.0.6
 dir=third_party/cuda-13.4
+runtime=0
+if [ "${1:-}" = --runtime ]; then runtime=1; fi
+platforms=(--platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64
+  --platform manylinux2010_x86_64 --platform manylinux_2_27_x86_64)
+
+# The run-time libraries (--runtime), into an existing toolkit.
+fetch_runtime() {
+  if [ -f "$dir/lib/libcublasLt.so.13" ] && [ -f "$dir/lib/libnvrtc.so.13" ]; then
+    echo "setup-cuda: cuBLAS, cuRAND and NVRTC already present in $dir/lib"
+    return
+  fi
+  local w
+  w=$(mktemp -d)
+  echo "setup-cuda: fetching cuBLAS 13.4.0.1, cuRAND 10.4.2.51 and NVRTC $CUDA wheels"
+  python3 -m pip download --quiet --no-deps --only-binary=:all: --python-version 3.11 \
+    "${platforms[@]}" -d "$w" nvidia-cublas==13.4.0.1 nvidia-curand==10.4.2.51 \
+    "nvidia-cuda-nvrtc==$CUDA"
+  python3 - "$w" "$dir/lib" <<'PY'
+import os, sys, zipfile, shutil
+wheels, out = sys.argv[1:]
+for whl in sorted(os.listdir(wheels)):
+    with zipfile.ZipFile(os.path.join(wheels, whl)) as z:
+        for info in z.infolist():
+            name = info.filename
+            if name.startswith("nvidia/cu13/lib/") and ".so" in name:
+                with z.open(info) as src, open(os.path.join(out, os.path.basename(name)), "wb") as f:
+                    shutil.copyfileobj(src, f)
+PY
+  rm -rf "$w"
+  echo "setup-cuda: cuBLAS, cuRAND and NVRTC installed in $dir/lib"
+}
 
 if [ -x "$dir/bin/nvcc" ] && [ -f "$dir/env.sh" ] && [ -L "$dir/lib/libcudart.so" ] &&
   [ -f "$dir/lib/stubs/libcublasLt.so" ]; then
   echo "setup-cuda: CUDA $CUDA already present in $dir"
+  if [ "$runtime" = 1 ]; then fetch_runtime; fi
   exit 0
 fi
 
@@ -31,8 +66,7 @@ tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 echo "setup-cuda: fetching CUDA $CUDA wheels (nvcc, runtime, crt, nvvm; cccl $CCCL)"
 python3 -m pip download --quiet --no-deps --only-binary=:all: \
-  --python-version 3.11 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
-  --platform manylinux2010_x86_64 -d "$tmp/w" \
+  --python-version 3.11 "${platforms[@]}" -d "$tmp/w" \
   "nvidia-cuda-nvcc==$CUDA" "nvidia-cuda-runtime==$CUDA" "nvidia-cuda-crt==$CUDA" \
   "nvidia-nvvm==$CUDA" "nvidia-cuda-cccl==$CCCL"
 rm -rf "$dir"
@@ -82,3 +116,4 @@ printf '__global__ void k(float *x) { x[threadIdx.x] *= 2.0f; }\n' > "$tmp/k.cu"
 "$dir/bin/nvcc" --ptx -arch=sm_80 -o "$tmp/k.ptx" "$tmp/k.cu"
 grep -q ".entry" "$tmp/k.ptx"
 echo "setup-cuda: CUDA $("$dir/bin/nvcc" --version | grep -o 'release [0-9.]*') installed in $dir"
+if [ "$runtime" = 1 ]; then fetch_runtime; fi
