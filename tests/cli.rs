@@ -235,6 +235,25 @@ fn agent_run_serves_a_checkpoint_through_the_step_api_with_each_planner() {
     assert!(!ok && err.contains("org.reverie.planner.nonesuch"), "{err}");
 }
 
+/// `reverie train` of 100 point-mass frames on the tiny preset into `run`, with `extra` flags.
+fn train_100_frames(run: &std::path::Path, extra: &[&str]) -> (bool, String, String) {
+    let run = run.to_str().unwrap();
+    let mut args = vec![
+        "train",
+        "--preset",
+        "tiny",
+        "--env",
+        "pointmass",
+        "--frames",
+        "100",
+        "--quiet",
+        "--run",
+        run,
+    ];
+    args.extend(extra);
+    reverie(&args)
+}
+
 #[test]
 fn out_of_range_settings_are_refused_before_anything_starts() {
     let dir = tempfile::tempdir().unwrap();
@@ -253,20 +272,7 @@ fn out_of_range_settings_are_refused_before_anything_starts() {
         ),
     ] {
         let run = dir.path().join(set.replace(['.', '='], "_"));
-        let (ok, _, err) = reverie(&[
-            "train",
-            "--preset",
-            "tiny",
-            "--env",
-            "pointmass",
-            "--frames",
-            "100",
-            "--quiet",
-            "--run",
-            run.to_str().unwrap(),
-            "--set",
-            set,
-        ]);
+        let (ok, _, err) = train_100_frames(&run, &["--set", set]);
         assert!(!ok && err.contains(says), "{set}: {err}");
         assert!(!run.join("ckpt").exists(), "{set}: the run started");
     }
@@ -299,20 +305,7 @@ fn devices_are_refused_before_anything_is_written_and_never_recorded() {
     ];
     for (device, says) in refusals {
         let run = dir.path().join(device.replace(':', "_"));
-        let (ok, _, err) = reverie(&[
-            "train",
-            "--preset",
-            "tiny",
-            "--env",
-            "pointmass",
-            "--frames",
-            "100",
-            "--quiet",
-            "--run",
-            run.to_str().unwrap(),
-            "--device",
-            device,
-        ]);
+        let (ok, _, err) = train_100_frames(&run, &["--device", device]);
         assert!(
             !ok && err.contains("--device: device") && err.contains(says),
             "{err}"
