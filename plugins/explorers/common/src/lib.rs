@@ -536,6 +536,29 @@ pub fn insert_zeros(
         .map_err(internal("init"))
 }
 
+/// An MLP's parameters as the reference initialises them: `fc<i>.weight` [widths[i-1], widths[i]]
+/// orthogonal (gain 1, drawn in layer order) and `fc<i>.bias` zero, for i = 1 .. widths.len() - 1.
+pub fn insert_orthogonal_mlp(
+    store: &mut ParamStore,
+    dev: &Device,
+    rng: &mut Rng,
+    widths: &[usize],
+) -> PluginResult<()> {
+    for (i, w) in widths.windows(2).enumerate() {
+        let n = i + 1;
+        insert_orthogonal(
+            store,
+            dev,
+            rng,
+            &format!("fc{n}.weight"),
+            &[w[0], w[1]],
+            1.0,
+        )?;
+        insert_zeros(store, dev, &format!("fc{n}.bias"), &[w[1]])?;
+    }
+    Ok(())
+}
+
 // ---- a trained module ----
 
 /// The variables of a trained module and their Adam.

@@ -16,8 +16,8 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor, Var, D};
 use reverie_explorer_common::{
     check_context_out, check_out, decode_state, device, encode_state, grad_reward,
-    insert_orthogonal, insert_zeros, internal, parse_config, regress_inputs, rng_meta, same_lead,
-    seq_input, to_vec, vjp_output, Seq, TrainNet,
+    insert_orthogonal_mlp, internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input,
+    to_vec, vjp_output, Seq, TrainNet,
 };
 use reverie_nn::layers::log_softmax;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -137,12 +137,7 @@ impl Diayn {
         let h = cfg.hidden.unwrap_or(f);
         let mut rng = Rng::new(seed);
         let mut store = ParamStore::new();
-        insert_orthogonal(&mut store, &dev, &mut rng, "fc1.weight", &[f, h], 1.0)?;
-        insert_zeros(&mut store, &dev, "fc1.bias", &[h])?;
-        insert_orthogonal(&mut store, &dev, &mut rng, "fc2.weight", &[h, h], 1.0)?;
-        insert_zeros(&mut store, &dev, "fc2.bias", &[h])?;
-        insert_orthogonal(&mut store, &dev, &mut rng, "fc3.weight", &[h, k], 1.0)?;
-        insert_zeros(&mut store, &dev, "fc3.bias", &[k])?;
+        insert_orthogonal_mlp(&mut store, &dev, &mut rng, &[f, h, h, k])?;
         let err = internal("diayn init");
         let disc =
             Disc::new(&mut Vb::trainable(&mut store, &mut rng, &dev), f, h, k).map_err(&err)?;

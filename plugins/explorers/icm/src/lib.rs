@@ -14,8 +14,8 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::{
-    check_out, decode_state, device, encode_state, insert_orthogonal, insert_zeros, internal,
-    parse_config, rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
+    check_out, decode_state, device, encode_state, insert_orthogonal_mlp, internal, parse_config,
+    rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
 };
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
 use reverie_sdk::author::{Inputs, OutTensor};
@@ -105,17 +105,7 @@ impl Icm {
         let dev = device(dims)?;
         let mut rng = Rng::new(dims.seed);
         let mut store = ParamStore::new();
-        insert_orthogonal(
-            &mut store,
-            &dev,
-            &mut rng,
-            "fc1.weight",
-            &[e + a, hidden],
-            1.0,
-        )?;
-        insert_zeros(&mut store, &dev, "fc1.bias", &[hidden])?;
-        insert_orthogonal(&mut store, &dev, &mut rng, "fc2.weight", &[hidden, e], 1.0)?;
-        insert_zeros(&mut store, &dev, "fc2.bias", &[e])?;
+        insert_orthogonal_mlp(&mut store, &dev, &mut rng, &[e + a, hidden, e])?;
         let err = internal("icm init");
         let train_fwd = Forward::new(
             &mut Vb::trainable(&mut store, &mut rng, &dev),
