@@ -27,8 +27,9 @@ pub fn parse(spec: &str) -> Result<Device, String> {
     cuda(ordinal)
 }
 
+/// CUDA GPU `ordinal`; without the `cuda` feature, the error that says how to build it.
 #[cfg(feature = "cuda")]
-fn cuda(ordinal: usize) -> Result<Device, String> {
+pub fn cuda(ordinal: usize) -> Result<Device, String> {
     Device::new_cuda(ordinal).map_err(|e| {
         format!(
             "device cuda:{ordinal}: {e} (is a GPU with that ordinal visible, and its driver's \
@@ -37,8 +38,9 @@ fn cuda(ordinal: usize) -> Result<Device, String> {
     })
 }
 
+/// CUDA GPU `ordinal`; without the `cuda` feature, the error that says how to build it.
 #[cfg(not(feature = "cuda"))]
-fn cuda(ordinal: usize) -> Result<Device, String> {
+pub fn cuda(ordinal: usize) -> Result<Device, String> {
     Err(format!(
         "device cuda:{ordinal}: this build has no CUDA backend; build it with `cargo build \
          --release --features cuda` after `bash scripts/setup-cuda.sh` (README, \"On a GPU\")"

@@ -41,27 +41,15 @@ pub fn internal(what: &str) -> impl Fn(candle_core::Error) -> PluginError + '_ {
 pub fn device(dims: &RvExplorerDims) -> PluginResult<Device> {
     match dims.device {
         RV_DEVICE_CPU => Ok(Device::Cpu),
-        RV_DEVICE_CUDA => cuda(dims.device_ordinal as usize),
+        RV_DEVICE_CUDA if !cfg!(feature = "cuda") => Ok(Device::Cpu),
+        RV_DEVICE_CUDA => reverie_nn::device::cuda(dims.device_ordinal as usize).map_err(|e| {
+            PluginError::new(reverie_sdk::RV_ERR_INTERNAL, format!("dims.device: {e}"))
+        }),
         d => Err(PluginError::invalid(format!(
             "dims.device is {d}: expected RV_DEVICE_CPU ({RV_DEVICE_CPU}) or RV_DEVICE_CUDA \
              ({RV_DEVICE_CUDA})"
         ))),
     }
-}
-
-#[cfg(feature = "cuda")]
-fn cuda(ordinal: usize) -> PluginResult<Device> {
-    Device::new_cuda(ordinal).map_err(|e| {
-        PluginError::new(
-            reverie_sdk::RV_ERR_INTERNAL,
-            format!("dims.device: CUDA GPU {ordinal}: {e}"),
-        )
-    })
-}
-
-#[cfg(not(feature = "cuda"))]
-fn cuda(_ordinal: usize) -> PluginResult<Device> {
-    Ok(Device::Cpu)
 }
 
 /// A checked `[B, T, ...]` (or `[N, T, ...]`) f32 input.
