@@ -11,6 +11,10 @@ conv2d / conv_transpose2d), and writes fixtures that the Rust tests compare agai
                                                  critic frozen; dynamics backprop into the actor)
   runtime/tests/fixtures/parts.safetensors       lambda-return, KL balance (above and below the
                                                  free nats), truncated-normal actor, ST sampler
+  runtime/tests/fixtures/*_autocast.safetensors  wm_pixels, wm_state and ac again with the same
+                                                 weights, inputs and noise, computed under
+                                                 torch.autocast("cpu", bfloat16) (config
+                                                 precision = "bf16")
 
 Each file holds `w.<param>` weights in reverie's layout (Linear weights stored (in, out)),
 `in.*` inputs, `noise.<i>` the noise tensors in the order the Rust code draws them, `out.*`
@@ -21,6 +25,7 @@ computes from exactly the bytes the Rust side loads.
     python3 -m venv .venv-bench && .venv-bench/bin/pip install torch numpy safetensors
     .venv-bench/bin/python scripts/torch_fixtures.py
 """
+import contextlib
 import json
 import os
 import sys
@@ -315,7 +320,18 @@ def write(name, tensors, meta):
     print(f"wrote {path} ({os.path.getsize(path)} bytes, {len(tensors)} tensors)")
 
 
-def wm_fixture(obs_kind, seed):
+def precision(autocast):
+    """The forward pass's context and the config the fixture records for it."""
+    if autocast:
+        return torch.autocast("cpu", dtype=torch.bfloat16), {**CFG, "precision": "bf16"}
+    return contextlib.nullcontext(), CFG
+
+
+def fixture_name(base, autocast):
+    return f"{base}_autocast.safetensors" if autocast else f"{base}.safetensors"
+
+
+def wm_fixture(obs_kind, seed, autocast=False):
     g = torch.Generator().manual_seed(seed)
     W = roundtrip(make_weights(obs_kind, g), os.path.join(OUT, f".tmp_{obs_kind}.safetensors"))
     os.remove(os.path.join(OUT, f".tmp_{obs_kind}.safetensors"))
@@ -323,8 +339,10 @@ def wm_fixture(obs_kind, seed):
     b, t = batch["reward"].shape
     noise = [torch.rand(b, S, C, generator=g) for _ in range(t)]
     P = params(W)
-    out, feat, _, _ = wm_loss(P, obs_kind, batch, noise)
-    out["loss"].backward()
+    ctx, cfg = precision(autocast)
+    with ctx:
+        out, feat, _, _ = wm_loss(P, obs_kind, batch, noise)
+    out["loss"].float().backward()
     T = {f"w.{k}": v for k, v in W.items()}
     T.update({f"in.{k}": v for k, v in batch.items()})
     T.update({f"noise.{i}": n for i, n in enumerate(noise)})
@@ -335,10 +353,11 @@ def wm_fixture(obs_kind, seed):
         if k.startswith(wm_prefixes):
             T[f"grad.{k}"] = p.grad if p.grad is not None else torch.zeros_like(p)
     obs_space = {"Pixels": {"height": 64, "width": 64, "channels": 3}} if obs_kind == "pixels" else {"State": {"dim": STATE_DIM}}
-    write(f"wm_{obs_kind}.safetensors", T, {"config": CFG, "obs_space": obs_space, "action_dim": A})
+    write(fixture_name(f"wm_{obs_kind}", autocast), T,
+          {"config": cfg, "obs_space": obs_space, "action_dim": A})
 
 
-def ac_fixture(seed):
+def ac_fixture(seed, autocast=False):
     g = torch.Generator().manual_seed(seed)
     W = make_weights("state", g)
     n = 6
@@ -350,7 +369,10 @@ def ac_fixture(seed):
         noise.append(torch.randn(n, A, generator=g) * 1.5)  # large enough that some samples clamp
         noise.append(torch.rand(n, S, C, generator=g))
     P = {k: (v.clone().requires_grad_(k.startswith(("actor.", "critic.")))) for k, v in W.items()}
-    actor_loss, critic_loss, target, reward, feat = ac_losses(P, stoch0, deter0, noise)
+    ctx, cfg = precision(autocast)
+    with ctx:
+        actor_loss, critic_loss, target, reward, feat = ac_losses(P, stoch0, deter0, noise)
+    actor_loss, critic_loss = actor_loss.float(), critic_loss.float()
     actor_loss.backward(retain_graph=True)
     ga = {k: P[k].grad.clone() for k in P if k.startswith("actor.")}
     for k in P:
@@ -367,7 +389,8 @@ def ac_fixture(seed):
     T["out.reward"] = reward
     T["out.feat"] = feat
     T.update({f"grad.{k}": v for k, v in {**ga, **gc}.items()})
-    write("ac.safetensors", T, {"config": CFG, "obs_space": {"State": {"dim": STATE_DIM}}, "action_dim": A})
+    write(fixture_name("ac", autocast), T,
+          {"config": cfg, "obs_space": {"State": {"dim": STATE_DIM}}, "action_dim": A})
 
 
 def parts_fixture(seed):
@@ -557,4 +580,7 @@ elif __name__ == "__main__":
     wm_fixture("state", 2)
     ac_fixture(3)
     parts_fixture(4)
+    wm_fixture("pixels", 1, autocast=True)
+    wm_fixture("state", 2, autocast=True)
+    ac_fixture(3, autocast=True)
     print("torch", torch.__version__, file=sys.stderr)

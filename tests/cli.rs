@@ -1,6 +1,6 @@
 //! The `reverie` binary as a user runs it.
 
-use reverie_tests::{build_dir, compile_c, train_tiny};
+use reverie_tests::{build_dir, compile_c, train_tiny, SMALL};
 use std::process::Command;
 
 fn reverie(args: &[&str]) -> (bool, String, String) {
@@ -276,6 +276,63 @@ fn out_of_range_settings_are_refused_before_anything_starts() {
         assert!(!ok && err.contains(says), "{set}: {err}");
         assert!(!run.join("ckpt").exists(), "{set}: the run started");
     }
+}
+
+/// `agent.precision = "bf16"` trains, is stored with the run, records what computed it in
+/// compute.jsonl, and the step API serves its checkpoint; a precision that does not exist is
+/// refused by name before anything is written.
+#[test]
+fn bf16_runs_train_record_what_computed_them_and_serve() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("fp16");
+    let (ok, _, err) = train_100_frames(&bad, &["--set", "agent.precision=fp16"]);
+    assert!(
+        !ok && err.contains("fp16") && err.contains("bf16") && err.contains("precision"),
+        "{err}"
+    );
+    assert!(
+        !bad.join("ckpt").exists(),
+        "a refused precision started a run"
+    );
+    // 600 frames with 400 of seeding: updates run at bf16 from frame 400 on.
+    let run = dir.path().join("run");
+    let r = run.to_str().unwrap();
+    let mut args = vec![
+        "train",
+        "--preset",
+        "tiny",
+        "--env",
+        "pointmass",
+        "--run",
+        r,
+    ];
+    args.extend(["--frames", "600", "--set", "agent.precision=bf16"]);
+    args.extend(SMALL);
+    let (ok, _, err) = reverie(&args);
+    assert!(ok, "{err}");
+    let updates = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(
+        updates.lines().count() > 1,
+        "no update was logged: {updates}"
+    );
+    assert!(
+        err.contains("compute: device cpu, precision bf16, engine bf16 products"),
+        "{err}"
+    );
+    let cfg = std::fs::read_to_string(run.join("config.resolved.toml")).unwrap();
+    assert!(cfg.contains("precision = \"bf16\""), "{cfg}");
+    let compute = std::fs::read_to_string(run.join("compute.jsonl")).unwrap();
+    assert_eq!(compute.lines().count(), 1, "{compute}");
+    let start: serde_json::Value = serde_json::from_str(compute.trim()).unwrap();
+    assert_eq!(start["precision"], "bf16", "{start}");
+    assert_eq!(start["device"], "cpu", "{start}");
+    assert_eq!(start["frame"], 0, "{start}");
+    assert!(
+        start["engine"].as_str().unwrap().contains("this CPU: AMX"),
+        "{start}"
+    );
+    let (ok, out, err) = reverie(&["agent", "run", r, "--episodes", "1"]);
+    assert!(ok && out.contains("return"), "{out}{err}");
 }
 
 /// Every file under `dir` with its bytes.

@@ -12,7 +12,9 @@
 //! weight copy after an update and checks that both paths took the same actions.
 //!
 //! `--device` (wm, ac): cpu (default), cuda or cuda:N; a GPU update is timed to the device's
-//! synchronisation.
+//! synchronisation. `--precision` (wm, ac): fp32 (default) or bf16 (`agent.precision`).
+//!
+//!     cargo bench -p reverie --bench update -- wm --batch 16 --seq 50 --precision bf16
 //!
 //! Prints one JSON line per measurement (fw, bench, variant, threads, median_ms, min_ms, reps,
 //! all_ms, peak_rss_mb; wm and ac also device). Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the caller.
@@ -69,13 +71,23 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .map_or(Ok(Device::Cpu), |s| reverie_nn::device::parse(s))
         .unwrap_or_else(|e| panic!("--device: {e}"));
+    let precision: reverie_nn::Precision = args
+        .iter()
+        .position(|a| a == "--precision")
+        .and_then(|i| args.get(i + 1))
+        .map_or(Ok(Default::default()), |s| s.parse())
+        .unwrap_or_else(|e| panic!("--precision: {e}"));
     let mut rng = Rng::new(0);
     let obs = ObsSpace::Pixels {
         height: 64,
         width: 64,
         channels: 3,
     };
-    let mut agent = Dreamer::new(&AgentConfig::default(), &obs, a, &mut rng, &dev).unwrap();
+    let cfg = AgentConfig {
+        precision,
+        ..Default::default()
+    };
+    let mut agent = Dreamer::new(&cfg, &obs, a, &mut rng, &dev).unwrap();
     let mut first = vec![0f32; b * t];
     for i in 0..b {
         first[i * t] = 1.0;
@@ -119,7 +131,7 @@ fn main() {
     let all: Vec<String> = times.iter().map(|x| format!("{x:.1}")).collect();
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into());
     println!(
-        "{{\"fw\":\"candle\",\"bench\":\"{which}_update\",\"variant\":\"b{b}_t{t}\",\"device\":\"{}\",\"threads\":\"{threads}\",\"median_ms\":{:.3},\"min_ms\":{min:.3},\"reps\":{},\"all_ms\":[{}],\"peak_rss_mb\":{:.0}}}",
+        "{{\"fw\":\"candle\",\"bench\":\"{which}_update\",\"variant\":\"b{b}_t{t}\",\"device\":\"{}\",\"precision\":\"{precision}\",\"threads\":\"{threads}\",\"median_ms\":{:.3},\"min_ms\":{min:.3},\"reps\":{},\"all_ms\":[{}],\"peak_rss_mb\":{:.0}}}",
         reverie_nn::device::label(&dev),
         median(&mut times),
         times.len(),

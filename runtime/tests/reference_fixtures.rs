@@ -67,6 +67,95 @@ fn world_model(name: &str) {
     assert_eq!(checked, agent.model_opt.vars().len());
 }
 
+/// Our bf16 path (`*_autocast` fixtures: config precision "bf16") against PyTorch's
+/// autocast-bf16 on the same weights, inputs and noise. The two round at different places
+/// (autocast keeps its products' outputs and the elementwise ops between them in bf16, reverie
+/// keeps them in f32), so each quantity may differ from autocast by about as much as autocast
+/// differs from f32: at most twice that (the f32 fixture's value) plus 1e-3.
+fn bf16_tracks_autocast(what: &str, got: &Tensor, autocast: &Tensor, fp32: &Tensor) {
+    let (e, scale) = (rel_err(got, autocast), rel_err(autocast, fp32));
+    assert!(
+        e <= 2.0 * scale + 1e-3,
+        "{what}: relative error {e:.3e} from torch autocast, which is {scale:.3e} from f32"
+    );
+}
+
+fn world_model_bf16(name: &str) {
+    let (fx, f32fx) = (
+        Fixture::load(&format!("{name}_autocast.safetensors")),
+        Fixture::load(&format!("{name}.safetensors")),
+    );
+    let agent = fx.agent();
+    assert_eq!(agent.cfg.precision, reverie_nn::Precision::Bf16);
+    let (loss, out, m) = agent.wm.loss(&fx.batch(), &mut fx.noise()).unwrap();
+    for (k, got) in [
+        ("loss", m.loss),
+        ("kl_loss", m.kl_loss),
+        ("obs_loss", m.obs_loss),
+        ("reward_loss", m.reward_loss),
+        ("model_kl", m.model_kl),
+    ] {
+        let (a, f) = (fx.get(&format!("out.{k}")), f32fx.get(&format!("out.{k}")));
+        bf16_tracks_autocast(k, &Tensor::new(&[got], a.device()).unwrap(), a, f);
+    }
+    bf16_tracks_autocast("feat", &out.feat, fx.get("out.feat"), f32fx.get("out.feat"));
+    let grads = loss.backward().unwrap();
+    let mut checked = 0;
+    for (k, want) in &fx.t {
+        let Some(p) = k.strip_prefix("grad.") else {
+            continue;
+        };
+        let got = grads.get(agent.store.get(p).unwrap().as_tensor()).unwrap();
+        bf16_tracks_autocast(&format!("grad {p}"), got, want, f32fx.get(k));
+        checked += 1;
+    }
+    assert_eq!(checked, agent.model_opt.vars().len());
+}
+
+#[test]
+fn world_model_pixels_bf16_matches_torch_autocast() {
+    world_model_bf16("wm_pixels");
+}
+
+#[test]
+fn world_model_state_bf16_matches_torch_autocast() {
+    world_model_bf16("wm_state");
+}
+
+#[test]
+fn actor_critic_bf16_matches_torch_autocast() {
+    let (fx, f32fx) = (
+        Fixture::load("ac_autocast.safetensors"),
+        Fixture::load("ac.safetensors"),
+    );
+    let mut agent = fx.agent();
+    assert_eq!(agent.cfg.precision, reverie_nn::Precision::Bf16);
+    let start = State {
+        stoch: fx.get("in.stoch").clone(),
+        deter: fx.get("in.deter").clone(),
+    };
+    let (actor_loss, critic_loss, _, imag) = agent.ac_losses(&start, &mut fx.noise()).unwrap();
+    let t = |k: &str| (fx.get(k), f32fx.get(k));
+    let (a, f) = t("out.feat");
+    bf16_tracks_autocast("imagined feat", &imag.feat().unwrap(), a, f);
+    for (k, got) in [("actor_loss", &actor_loss), ("critic_loss", &critic_loss)] {
+        let (a, f) = t(&format!("out.{k}"));
+        bf16_tracks_autocast(k, &got.reshape(1).unwrap(), a, f);
+    }
+    let (ga, gc) = (
+        actor_loss.backward().unwrap(),
+        critic_loss.backward().unwrap(),
+    );
+    for (k, want) in &fx.t {
+        let Some(p) = k.strip_prefix("grad.") else {
+            continue;
+        };
+        let g = if p.starts_with("actor.") { &ga } else { &gc };
+        let got = g.get(agent.store.get(p).unwrap().as_tensor()).unwrap();
+        bf16_tracks_autocast(&format!("grad {p}"), got, want, f32fx.get(k));
+    }
+}
+
 #[test]
 fn world_model_pixels_matches_torch() {
     world_model("wm_pixels.safetensors");

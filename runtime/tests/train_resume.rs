@@ -207,6 +207,20 @@ fn sigkill_and_resume_matches_an_uninterrupted_run() {
     run_to_end(&b, SHORT, &["--resume"]);
     assert!(latest_frames(&b) >= 1400);
     assert_same_run(&a, &b);
+    // compute.jsonl alone grows on resume: a line for the start and one for the resume (from
+    // the checkpoint's frame on).
+    let starts: Vec<serde_json::Value> = std::fs::read_to_string(b.join("compute.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(starts.len(), 2, "{starts:?}");
+    assert_eq!(starts[0]["frame"], 0);
+    assert!(starts[1]["frame"].as_u64().unwrap() >= 800, "{starts:?}");
+    assert!(
+        starts.iter().all(|s| s["precision"] == "fp32"),
+        "{starts:?}"
+    );
 
     // A flag that would change the stored config is refused with the diff, not dropped.
     let out = command(&b, SHORT, &["--resume", "--seed", "5"])

@@ -18,7 +18,8 @@ use reverie_nn::dist::{categorical_kl, onehot_sample, onehot_st};
 use reverie_nn::kernels::{self, gemm::Mat};
 use reverie_nn::layers::{elu, sigmoid};
 use reverie_nn::{
-    Adam, AdamConfig, Conv2d, ConvTranspose2d, Linear, LnGru, Mlp, ParamStore, Rng, ScanLinear, Vb,
+    Adam, AdamConfig, Conv2d, ConvTranspose2d, Linear, LnGru, Mlp, ParamStore, Precision, Rng,
+    ScanLinear, Vb,
 };
 
 const S: usize = 32;
@@ -617,7 +618,8 @@ fn w4(a: &Args, mode: &str) -> Result<()> {
     Ok(())
 }
 
-/// Peak single-call GEMM rate of the kernels' `sgemm` (one thread) and of candle's matmul.
+/// Peak single-call GEMM rate of the kernels' `sgemm` (one thread) at fp32 and at bf16
+/// (interleaved rep by rep), and of candle's matmul.
 fn peak(a: &Args, mode: &str) -> Result<()> {
     let reps = a.get("reps", 10);
     let dev = Device::Cpu;
@@ -626,23 +628,32 @@ fn peak(a: &Args, mode: &str) -> Result<()> {
         let x = rng.normal_vec(m * k);
         let w = rng.normal_vec(k * n);
         let mut out = vec![0.0f32; m * n];
-        let ts = bench(2, reps, || {
-            kernels::gemm::sgemm(m, n, k, &mut out, n, false, Mat::rm(&x, k), Mat::rm(&w, n));
-            Ok(())
-        })?;
         let macs = (m * k * n) as f64;
-        let med = {
-            let mut s = ts.clone();
-            s.sort_by(|a, b| a.partial_cmp(b).unwrap());
-            s[s.len() / 2]
-        };
-        report(
-            mode,
-            "peak_sgemm_1thread",
-            &format!("{m}x{k}x{n}_gflops{:.1}", 2.0 * macs / med / 1e6),
-            macs,
-            &ts,
-        );
+        let mut times = [Vec::new(), Vec::new()];
+        let precisions = [Precision::Fp32, Precision::Bf16];
+        for r in 0..reps + 2 {
+            for (prec, ts) in precisions.iter().zip(&mut times) {
+                let (a, b) = (Mat::rm(&x, k), Mat::rm(&w, n));
+                let t = Instant::now();
+                kernels::gemm::sgemm(*prec, m, n, k, &mut out, n, false, a, b);
+                if r >= 2 {
+                    ts.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+        }
+        for (prec, ts) in precisions.iter().zip(&times) {
+            let med = {
+                let mut s = ts.clone();
+                s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                s[s.len() / 2]
+            };
+            let name = match prec {
+                Precision::Fp32 => "peak_sgemm_1thread",
+                Precision::Bf16 => "peak_sgemm_bf16_1thread",
+            };
+            let tag = format!("{m}x{k}x{n}_gflops{:.1}", 2.0 * macs / med / 1e6);
+            report(mode, name, &tag, macs, ts);
+        }
         let xt = Tensor::from_vec(x.clone(), (m, k), &dev)?;
         let wt = Tensor::from_vec(w.clone(), (k, n), &dev)?;
         let ts = bench(2, reps, || xt.matmul(&wt).map(|_| ()))?;
@@ -687,10 +698,11 @@ fn convgemm(a: &Args, mode: &str) -> Result<()> {
         let mut t_crate = Vec::with_capacity(reps);
         for r in 0..reps + 10 {
             let t = Instant::now();
-            kernels::gemm::sgemm_unpacked(m, n, k, &mut out, n, &w, k, &cols, n);
+            kernels::gemm::sgemm_unpacked(Precision::Fp32, m, n, k, &mut out, n, &w, k, &cols, n);
             let e1 = t.elapsed().as_secs_f64() * 1e3;
             let t = Instant::now();
             kernels::gemm::sgemm(
+                Precision::Fp32,
                 m,
                 n,
                 k,

@@ -3,11 +3,17 @@
 //! Every hot operation sits behind a small free function (`linear`, `conv2d`, `conv_transpose2d`,
 //! `elu`, `layer_norm`, `ln_gru_step`) so that a fused kernel can later replace one function
 //! without touching the model code.
+//!
+//! Linears and convolutions keep the [`Precision`] of the [`Vb`] that built them and run their
+//! products at it (crate::precision); candle's path (kernels off, or off the CPU) takes bf16 as
+//! autocast does, operands cast to bf16 and the result cast back (on the CPU the operands are
+//! only rounded, as the kernels do).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, D};
 
 use crate::kernels;
 use crate::params::{Init, Vb};
+use crate::precision::Precision;
 
 /// ELU(alpha = 1), differentiable.
 pub fn elu(x: &Tensor) -> Result<Tensor> {
@@ -36,14 +42,26 @@ pub fn softmax(x: &Tensor) -> Result<Tensor> {
     log_softmax(x)?.exp()
 }
 
-/// `x @ w + b` with `w` stored (in, out) — no transposed view in the graph (candle.md §6.4).
-/// Accepts any rank >= 2; leading dimensions are flattened.
-pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+/// `t` as candle's products at `prec` take it: itself at fp32; at bf16 cast to bf16 (on the
+/// CPU, where candle lacks bf16 matmuls, cast back to f32: the kernels' numerics).
+fn operand(prec: Precision, t: &Tensor) -> Result<Tensor> {
+    match prec {
+        Precision::Fp32 => Ok(t.clone()),
+        Precision::Bf16 if t.device().is_cpu() => t.to_dtype(DType::BF16)?.to_dtype(t.dtype()),
+        Precision::Bf16 => t.to_dtype(DType::BF16),
+    }
+}
+
+/// `x @ w + b` with `w` stored (in, out) — no transposed view in the graph (candle.md §6.4),
+/// the product at `prec`. Accepts any rank >= 2; leading dimensions are flattened.
+pub fn linear(prec: Precision, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     rowwise(x, |x| {
         if kernels::applies(x) {
-            return kernels::linear2d(x, w, b);
+            return kernels::linear2d(prec, x, w, b);
         }
-        let y = x.matmul(w)?;
+        let y = operand(prec, x)?
+            .matmul(&operand(prec, w)?)?
+            .to_dtype(x.dtype())?;
         match b {
             Some(b) => y.broadcast_add(b),
             None => Ok(y),
@@ -75,21 +93,38 @@ pub fn layer_norm(x: &Tensor, gamma: &Tensor, beta: &Tensor, eps: f64) -> Result
     xn.broadcast_mul(gamma)?.broadcast_add(beta)
 }
 
-/// Conv2d, no padding, with bias; weight (out, in, k, k).
-pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+/// Conv2d, no padding, with bias, the products at `prec`; weight (out, in, k, k).
+pub fn conv2d(
+    prec: Precision,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+) -> Result<Tensor> {
     if kernels::applies(x) {
-        return kernels::conv2d(x, w, b, stride);
+        return kernels::conv2d(prec, x, w, b, stride);
     }
-    let y = x.conv2d(w, 0, stride, 1, 1)?;
+    let y = operand(prec, x)?
+        .conv2d(&operand(prec, w)?, 0, stride, 1, 1)?
+        .to_dtype(x.dtype())?;
     y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)
 }
 
-/// ConvTranspose2d, no padding, with bias; weight (in, out, k, k) as in torch.
-pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+/// ConvTranspose2d, no padding, with bias, the products at `prec`; weight (in, out, k, k) as
+/// in torch.
+pub fn conv_transpose2d(
+    prec: Precision,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+) -> Result<Tensor> {
     if kernels::applies(x) {
-        return kernels::conv_transpose2d(x, w, b, stride);
+        return kernels::conv_transpose2d(prec, x, w, b, stride);
     }
-    let y = x.conv_transpose2d(w, 0, 0, stride, 1)?;
+    let y = operand(prec, x)?
+        .conv_transpose2d(&operand(prec, w)?, 0, 0, stride, 1)?
+        .to_dtype(x.dtype())?;
     y.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?)
 }
 
@@ -102,6 +137,7 @@ fn torch_bound(fan_in: usize) -> Init {
 pub struct Linear {
     pub w: Tensor,
     pub b: Option<Tensor>,
+    pub prec: Precision,
 }
 
 impl Linear {
@@ -112,14 +148,18 @@ impl Linear {
         } else {
             None
         };
-        Ok(Linear { w, b })
+        Ok(Linear {
+            w,
+            b,
+            prec: vb.precision(),
+        })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        linear(x, &self.w, self.b.as_ref())
+        linear(self.prec, x, &self.w, self.b.as_ref())
     }
     /// This Linear for the steps of one scan.
     pub fn scan(&self) -> ScanLinear {
-        ScanLinear::new(&self.w, self.b.as_ref())
+        ScanLinear::new(self.prec, &self.w, self.b.as_ref())
     }
     pub fn in_dim(&self) -> usize {
         self.w.dims()[0]
@@ -136,23 +176,25 @@ impl Linear {
 pub struct ScanLinear {
     w: Tensor,
     b: Option<Tensor>,
+    prec: Precision,
     grads: kernels::ScanGrads,
 }
 
 impl ScanLinear {
-    /// `w` (in, out), `b` (out).
-    pub fn new(w: &Tensor, b: Option<&Tensor>) -> Self {
+    /// `w` (in, out), `b` (out), the products at `prec`.
+    pub fn new(prec: Precision, w: &Tensor, b: Option<&Tensor>) -> Self {
         ScanLinear {
             w: w.clone(),
             b: b.cloned(),
-            grads: kernels::ScanGrads::new(),
+            prec,
+            grads: kernels::ScanGrads::new(prec),
         }
     }
 
     /// `x @ w + b`, x (..., in).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if !kernels::applies(x) {
-            return linear(x, &self.w, self.b.as_ref());
+            return linear(self.prec, x, &self.w, self.b.as_ref());
         }
         rowwise(x, |x| self.grads.step(x, &self.w, self.b.as_ref()))
     }
@@ -216,6 +258,7 @@ impl Mlp {
         let (lead, ka) = a.dims().split_at(a.rank() - 1);
         let rows = lead.iter().product::<usize>();
         let y = kernels::linear_cat2d(
+            first.prec,
             &a.reshape((rows, ka[0]))?,
             &b.reshape((rows, b.dim(D::Minus1)?))?,
             &first.w,
@@ -278,6 +321,7 @@ pub struct Conv2d {
     pub w: Tensor,
     pub b: Tensor,
     pub stride: usize,
+    pub prec: Precision,
 }
 
 impl Conv2d {
@@ -285,10 +329,11 @@ impl Conv2d {
         let fan_in = cin * k * k;
         let w = vb.get("weight", &[cout, cin, k, k], torch_bound(fan_in))?;
         let b = vb.get("bias", &[cout], torch_bound(fan_in))?;
-        Ok(Conv2d { w, b, stride })
+        let prec = vb.precision();
+        Ok(Conv2d { w, b, stride, prec })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        conv2d(x, &self.w, &self.b, self.stride)
+        conv2d(self.prec, x, &self.w, &self.b, self.stride)
     }
 }
 
@@ -297,6 +342,7 @@ pub struct ConvTranspose2d {
     pub w: Tensor,
     pub b: Tensor,
     pub stride: usize,
+    pub prec: Precision,
 }
 
 impl ConvTranspose2d {
@@ -306,10 +352,11 @@ impl ConvTranspose2d {
         let fan_in = cout * k * k;
         let w = vb.get("weight", &[cin, cout, k, k], torch_bound(fan_in))?;
         let b = vb.get("bias", &[cout], torch_bound(fan_in))?;
-        Ok(ConvTranspose2d { w, b, stride })
+        let prec = vb.precision();
+        Ok(ConvTranspose2d { w, b, stride, prec })
     }
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        conv_transpose2d(x, &self.w, &self.b, self.stride)
+        conv_transpose2d(self.prec, x, &self.w, &self.b, self.stride)
     }
 }
 

@@ -13,10 +13,12 @@ pub mod layers;
 pub mod norm;
 pub mod optim;
 pub mod params;
+pub mod precision;
 pub mod rng;
 
 pub use candle_core;
 pub use layers::{Conv2d, ConvTranspose2d, LayerNorm, Linear, LnGru, Mlp, ScanLinear, ScanMlp};
 pub use optim::{Adam, AdamConfig};
 pub use params::{Init, ParamStore, Vb};
+pub use precision::Precision;
 pub use rng::{GivenNoise, Noise, Rng};

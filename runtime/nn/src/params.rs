@@ -10,6 +10,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 
+use crate::precision::Precision;
 use crate::rng::Rng;
 
 /// How a new parameter is initialised.
@@ -160,6 +161,7 @@ pub struct Vb<'a> {
     prefix: String,
     frozen: bool,
     dev: Device,
+    prec: Precision,
 }
 
 impl<'a> Vb<'a> {
@@ -171,6 +173,7 @@ impl<'a> Vb<'a> {
             prefix: String::new(),
             frozen: false,
             dev: dev.clone(),
+            prec: Precision::Fp32,
         }
     }
 
@@ -182,11 +185,22 @@ impl<'a> Vb<'a> {
             prefix: String::new(),
             frozen: true,
             dev: dev.clone(),
+            prec: Precision::Fp32,
         }
+    }
+
+    /// Modules built through this builder run their products at `prec` (default fp32).
+    pub fn with_precision(mut self, prec: Precision) -> Self {
+        self.prec = prec;
+        self
     }
 
     pub fn device(&self) -> &Device {
         &self.dev
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.prec
     }
 
     /// A builder for the sub-module `name` (names are joined with '.').
@@ -202,6 +216,7 @@ impl<'a> Vb<'a> {
             prefix,
             frozen: self.frozen,
             dev: self.dev.clone(),
+            prec: self.prec,
         }
     }
 

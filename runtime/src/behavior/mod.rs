@@ -252,6 +252,7 @@ pub fn fold_context(mlp: &Mlp, c: &Tensor, successor_features: bool) -> Result<M
                 Some(b) => (b + cw)?,
                 None => cw,
             }),
+            prec: l.prec,
         })
     };
     let mut m = mlp.clone();
@@ -269,6 +270,7 @@ pub fn fold_context(mlp: &Mlp, c: &Tensor, successor_features: bool) -> Result<M
         *o = Linear {
             w: o.w.matmul(&ct)?,
             b,
+            prec: o.prec,
         };
     }
     Ok(m)

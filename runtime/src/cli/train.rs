@@ -354,6 +354,12 @@ fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) 
         device,
     };
     let mut t = Trainer::new(cfg, registry, &opts)?;
+    let compute: Vec<String> = t
+        .compute()
+        .iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect();
+    eprintln!("compute: {}", compute.join(", "));
     if a.resume {
         for (d, e) in t.resume()? {
             eprintln!(

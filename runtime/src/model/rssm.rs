@@ -208,7 +208,7 @@ impl Rssm {
         // obs_out weight rows: [deter (d), embed (E)].
         let w_h = self.obs_out.w.narrow(0, 0, d)?;
         let w_e = self.obs_out.w.narrow(0, d, self.embed_dim)?;
-        let e_proj = linear(embed, &w_e, self.obs_out.b.as_ref())?; // (B, T, H)
+        let e_proj = linear(self.obs_out.prec, embed, &w_e, self.obs_out.b.as_ref())?; // (B, T, H)
         let e_proj = e_proj.transpose(0, 1)?.contiguous()?; // (T, B, H)
         let action_t = action.transpose(0, 1)?.contiguous()?;
         let keep_t = is_first.affine(-1.0, 1.0)?.transpose(0, 1)?.contiguous()?;
@@ -216,7 +216,7 @@ impl Rssm {
         let (img_in, gru, obs_h, obs_dist) = (
             self.img_in.scan(),
             self.cell.lin.scan(),
-            ScanLinear::new(&w_h, None),
+            ScanLinear::new(self.obs_out.prec, &w_h, None),
             self.obs_dist.scan(),
         );
         let mut state = self.initial(b, dev)?;

@@ -328,6 +328,22 @@ mod tests {
     }
 
     #[test]
+    fn precision_is_read_and_a_wrong_one_is_named() {
+        let c = Config::from_toml("[agent]\nprecision = \"bf16\"\n").unwrap();
+        assert_eq!(c.agent.precision, reverie_nn::Precision::Bf16);
+        assert_eq!(
+            Config::default().agent.precision,
+            reverie_nn::Precision::Fp32
+        );
+        let e = Config::from_toml("[agent]\nprecision = \"fp16\"\n").unwrap_err();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains("precision") && e.contains("fp16") && e.contains("bf16"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn env_names_resolve() {
         let mut c = Config::default();
         c.env.id = "dmc:walker_stand".into();

@@ -7,7 +7,7 @@ use reverie_nn::kernels::imagine::ImagineNet;
 use reverie_nn::kernels::plan::{ImagNet, MlpNet};
 use reverie_nn::kernels::{self, with_f32};
 use reverie_nn::norm::StreamNorm;
-use reverie_nn::{Adam, Mlp, Noise, ParamStore, Rng, Vb};
+use reverie_nn::{Adam, Mlp, Noise, ParamStore, Precision, Rng, Vb};
 use serde::{Deserialize, Serialize};
 
 use crate::behavior::{
@@ -44,6 +44,9 @@ fn plugin_err(e: anyhow::Error) -> candle_core::Error {
 pub struct AgentConfig {
     pub model: ModelConfig,
     pub behavior: BehaviorConfig,
+    /// The matrix products' arithmetic, `fp32` or `bf16` (reverie_nn::precision): the world
+    /// model, actor and critic, in training, acting and planning alike.
+    pub precision: Precision,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -204,7 +207,7 @@ impl Dreamer {
             Ok((actor, critic, slow))
         };
         let (wm, actor, critic) = {
-            let mut vb = Vb::trainable(&mut store, rng, dev);
+            let mut vb = Vb::trainable(&mut store, rng, dev).with_precision(cfg.precision);
             let wm = WorldModel::new(&mut vb, &cfg.model, obs, action_dim)?;
             let (actor, critic, _) = heads(&mut vb, wm.feat_dim())?;
             (wm, actor, critic)
@@ -216,7 +219,7 @@ impl Dreamer {
         // weights rather than an independent initialisation.
         store.copy_prefix("critic.", "critic_slow.")?;
         let (wm_frozen, actor_frozen, slow_critic) = {
-            let mut vb = Vb::frozen(&mut store, dev);
+            let mut vb = Vb::frozen(&mut store, dev).with_precision(cfg.precision);
             let wm_frozen = WorldModel::new(&mut vb, &cfg.model, obs, action_dim)?;
             let (actor_frozen, _, slow) = heads(&mut vb, wm_frozen.feat_dim())?;
             (wm_frozen, actor_frozen, slow)
@@ -985,10 +988,14 @@ pub(super) mod tests {
     /// The host acting path follows the candle path step by step: same actions, latents and
     /// random draws over 20 steps with an `is_first` reset and an update (the weight copy) in
     /// between, exploring and not.
-    fn host_acting_matches_candle_acting(obs: ObsSpace) {
+    fn host_acting_matches_candle_acting(obs: ObsSpace, precision: Precision) {
         let dev = Device::Cpu;
         let mut rng = Rng::new(2);
-        let mut agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
+        let cfg = AgentConfig {
+            precision,
+            ..tiny_cfg()
+        };
+        let mut agent = Dreamer::new(&cfg, &obs, 2, &mut rng, &dev).unwrap();
         let mut host = agent.initial_act_state_host().unwrap();
         let mut cand = agent.initial_act_state_candle().unwrap();
         let (mut rng_h, mut rng_c) = (Rng::new(9), Rng::new(9));
@@ -1039,18 +1046,96 @@ pub(super) mod tests {
         }
     }
 
+    const PIXELS: ObsSpace = ObsSpace::Pixels {
+        height: 64,
+        width: 64,
+        channels: 3,
+    };
+
     #[test]
     fn host_acting_matches_candle_acting_state() {
-        host_acting_matches_candle_acting(ObsSpace::State { dim: 5 });
+        host_acting_matches_candle_acting(ObsSpace::State { dim: 5 }, Precision::Fp32);
     }
 
     #[test]
     fn host_acting_matches_candle_acting_pixels() {
-        host_acting_matches_candle_acting(ObsSpace::Pixels {
-            height: 64,
-            width: 64,
-            channels: 3,
-        });
+        host_acting_matches_candle_acting(PIXELS, Precision::Fp32);
+    }
+
+    #[test]
+    fn host_acting_matches_candle_acting_bf16() {
+        host_acting_matches_candle_acting(ObsSpace::State { dim: 5 }, Precision::Bf16);
+        host_acting_matches_candle_acting(PIXELS, Precision::Bf16);
+    }
+
+    /// A bf16 agent and its fp32 twin (the same weights: initialisation does not depend on the
+    /// precision) compute world-model and actor-critic losses within bf16's rounding of each
+    /// other, but not equal ones, and act alike over a fixed episode.
+    #[test]
+    fn bf16_agent_tracks_its_fp32_twin() {
+        let dev = Device::Cpu;
+        let mut twins: Vec<Dreamer> = [Precision::Fp32, Precision::Bf16]
+            .into_iter()
+            .map(|precision| {
+                let cfg = AgentConfig {
+                    precision,
+                    ..tiny_cfg()
+                };
+                Dreamer::new(&cfg, &PIXELS, 2, &mut Rng::new(4), &dev).unwrap()
+            })
+            .collect();
+        let (f, b) = (&twins[0], &twins[1]);
+        for ((n, vf), (_, vb)) in f.store.vars().iter().zip(b.store.vars()) {
+            let d = (vf.as_tensor() - vb.as_tensor()).unwrap().abs().unwrap();
+            assert_eq!(d.max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "{n}");
+        }
+        let batch = random_batch(&mut Rng::new(5), &PIXELS, 3, 6, 2);
+        let losses = |a: &mut Dreamer| -> Vec<f32> {
+            let (_, out, m) = a.wm.loss(&batch, &mut Rng::new(6)).unwrap();
+            let start = out.detach().unwrap().observed.flat_states().unwrap();
+            let (_, _, ac, _) = a.ac_losses(&start, &mut Rng::new(7)).unwrap();
+            vec![
+                m.obs_loss,
+                m.reward_loss,
+                m.kl_loss,
+                ac.actor_loss,
+                ac.critic_loss,
+            ]
+        };
+        let (lf, lb) = (losses(&mut twins[0]), losses(&mut twins[1]));
+        // Measured: obs 11850.41 vs 11850.40, reward 1.58622 vs 1.58634, actor 0.02319 vs
+        // 0.02273, critic 0.913655 vs 0.913705; actions within 6.3e-4.
+        for (i, (x, y)) in lf.iter().zip(&lb).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-2 * x.abs() + 2e-3,
+                "loss {i}: fp32 {x} vs bf16 {y}"
+            );
+        }
+        assert_ne!(
+            lf, lb,
+            "bf16 losses equal the fp32 ones: nothing was rounded"
+        );
+        // Evaluation acting over 30 steps of one episode from the same frames.
+        let mut frames = Rng::new(8);
+        let mut states: Vec<ActState> = twins
+            .iter_mut()
+            .map(|a| a.initial_act_state().unwrap())
+            .collect();
+        let mut worst = 0.0f32;
+        for i in 0..30 {
+            let o = frames
+                .uniform_tensor((1, 3, 64, 64), -0.5, 0.5, &dev)
+                .unwrap();
+            let acts: Vec<Vec<f32>> = twins
+                .iter_mut()
+                .zip(&mut states)
+                .map(|(a, s)| a.act(&o, i == 0, s, false, &mut Rng::new(9)).unwrap())
+                .collect();
+            for (x, y) in acts[0].iter().zip(&acts[1]) {
+                worst = worst.max((x - y).abs());
+            }
+        }
+        assert!(worst < 1e-2, "actions of the twins differ by up to {worst}");
     }
 
     /// Acting, on both paths: evaluation is deterministic for a seed, follows the observation,

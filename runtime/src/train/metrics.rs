@@ -1,7 +1,8 @@
 //! Metrics sinks: every record goes to `metrics.jsonl`; episode, eval and update records also go
 //! to `episodes.csv`, `eval.csv` and `train.csv` with a fixed header. Resume truncates the files
 //! back to the sizes recorded in the checkpoint, so records from the lost in-flight episode
-//! vanish and the logs stay exactly those of an uninterrupted run.
+//! vanish and the logs stay exactly those of an uninterrupted run. `compute.jsonl` is the one log
+//! a resume appends to: a line per process start saying what computed the run from there on.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
@@ -12,6 +13,7 @@ use anyhow::{Context, Result};
 use serde_json::Value;
 
 pub const FILES: &[&str] = &["metrics.jsonl", "episodes.csv", "eval.csv", "train.csv"];
+const COMPUTE: &str = "compute.jsonl";
 
 pub struct Metrics {
     dir: PathBuf,
@@ -50,6 +52,10 @@ impl Metrics {
 
     /// Empties the files (a new run in a folder whose earlier run wrote no checkpoint).
     pub fn clear(&self) -> Result<()> {
+        let compute = self.dir.join(COMPUTE);
+        if compute.exists() {
+            std::fs::remove_file(compute)?;
+        }
         self.truncate(&[0; FILES.len()])
     }
 
@@ -94,6 +100,21 @@ impl Metrics {
         }
         let row: Vec<String> = fields.values().map(|v| format!("{v}")).collect();
         writeln!(f, "{}", row.join(","))?;
+        Ok(())
+    }
+}
+
+impl Metrics {
+    /// Appends to `compute.jsonl` what this process computes the run with from `frame` on
+    /// (at every start and resume, so a run resumed elsewhere says so).
+    pub fn write_compute(&self, frame: u64, fields: &[(&str, String)]) -> Result<()> {
+        let mut obj = serde_json::Map::new();
+        obj.insert("frame".into(), Value::from(frame));
+        for (k, v) in fields {
+            obj.insert((*k).into(), Value::String(v.clone()));
+        }
+        let mut f = open_append(&self.dir.join(COMPUTE))?;
+        writeln!(f, "{}", Value::Object(obj))?;
         Ok(())
     }
 }

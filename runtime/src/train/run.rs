@@ -509,6 +509,17 @@ impl Trainer {
         self.st.step * self.action_repeat
     }
 
+    /// What this process trains with: device, precision and what computes it, threads.
+    pub fn compute(&self) -> Vec<(&'static str, String)> {
+        let prec = self.cfg.agent.precision;
+        vec![
+            ("device", reverie_nn::device::label(self.agent.device())),
+            ("precision", prec.to_string()),
+            ("engine", reverie_nn::precision::engine(prec)),
+            ("threads", rayon::current_num_threads().to_string()),
+        ]
+    }
+
     /// Writes the checkpoint for the current (episode-boundary) state, and the snapshot when
     /// this is the first episode end at or after the next `explore.snapshots` entry.
     pub fn save_checkpoint(&mut self) -> Result<()> {
@@ -1005,6 +1016,7 @@ impl Trainer {
             (None, None) => 1,
         };
         let evaluates = tc.eval_every_frames > 0 && !self.reward_free();
+        self.metrics.write_compute(self.frames(), &self.compute())?;
         loop {
             // Episode start.
             self.env.reset(&mut obs)?;

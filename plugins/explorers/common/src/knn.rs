@@ -14,6 +14,7 @@
 
 use rayon::prelude::*;
 use reverie_nn::kernels::gemm::{sgemm, Mat};
+use reverie_nn::Precision;
 
 /// Rows per parallel block.
 pub const ROW_BLOCK: usize = 256;
@@ -71,6 +72,7 @@ pub fn knn_distances_blocked(
                 let xcol = &xc[c0 * d..(c0 + cols) * d];
                 // tile[i, j] = x_i · x_j for the rows and this column block.
                 sgemm(
+                    Precision::Fp32,
                     rows,
                     cols,
                     d,

@@ -18,6 +18,7 @@ use super::math::{sigmoid, tanh};
 use super::plan::{copy_into, elu_inplace, sample_idx, Dense, DeterNet, MlpNet};
 use crate::dist::TruncNormal;
 use crate::layers::{Conv2d, Linear, LnGru, Mlp};
+use crate::precision::Precision;
 use crate::rng::Rng;
 
 /// The encoder's candle layers.
@@ -153,6 +154,7 @@ struct ConvNet {
     w: Vec<f32>,
     b: Vec<f32>,
     shape: ConvShape,
+    prec: Precision,
 }
 
 enum EncoderNet {
@@ -210,6 +212,7 @@ impl ActNet {
                         w: vec![0.0; c.w.elem_count()],
                         b: vec![0.0; c.b.elem_count()],
                         shape,
+                        prec: c.prec,
                     });
                 }
                 let embed = dims.iter().product();
@@ -342,7 +345,7 @@ impl ActNet {
                 for (i, c) in nets.iter().enumerate() {
                     let input: &[f32] = if i == 0 { obs } else { &src[..] };
                     let out = &mut dst[..c.shape.out_len()];
-                    conv2d_chunk(&c.shape, input, &c.w, &c.b, out, cols, &mut []);
+                    conv2d_chunk(c.prec, &c.shape, input, &c.w, &c.b, out, cols, &mut []);
                     elu_inplace(out);
                     std::mem::swap(&mut src, &mut dst);
                 }

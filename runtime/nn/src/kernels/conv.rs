@@ -19,6 +19,7 @@ use rayon::prelude::*;
 
 use super::gemm::{sgemm, sgemm_unpacked, Mat};
 use super::{cpu_slice, from_vec, with_f32};
+use crate::precision::Precision;
 
 /// Target number of GEMM columns per chunk (samples × output pixels).
 const COLS_TARGET: usize = 256;
@@ -218,7 +219,9 @@ impl ConvShape {
 
 /// conv2d + bias of the `ych.len() / out_len` samples in `xs` into `ych` (batch-major), with
 /// scratch `cols` (rows × samples·p) and, for more than one sample, `tmp` (o × samples·p).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn conv2d_chunk(
+    prec: Precision,
     sh: &ConvShape,
     xs: &[f32],
     w: &[f32],
@@ -240,29 +243,40 @@ pub(super) fn conv2d_chunk(
     }
     if nbj == 1 {
         // One sample (acting, or a large map): small enough to skip packing, and so allocation.
-        sgemm_unpacked(o, q, rows, out, q, w, rows, cols, q);
+        sgemm_unpacked(prec, o, q, rows, out, q, w, rows, cols, q);
     } else {
-        sgemm(o, q, rows, out, q, true, Mat::rm(w, rows), Mat::rm(cols, q));
+        sgemm(
+            prec,
+            o,
+            q,
+            rows,
+            out,
+            q,
+            true,
+            Mat::rm(w, rows),
+            Mat::rm(cols, q),
+        );
     }
     if nbj > 1 {
         scatter(&tmp[..o * q], o, p, nbj, ych);
     }
 }
 
-fn conv2d_fwd(sh: &ConvShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+fn conv2d_fwd(prec: Precision, sh: &ConvShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
     let (n, o, g) = (sh.n, sh.o, sh.g);
     let (p, rows, xsz) = (g.small(), g.rows(), g.big());
     let nb = chunk_len(n, p);
     let mut y = vec![0.0f32; n * o * p];
     y.par_chunks_mut(nb * o * p).enumerate().for_each_init(
         || (vec![0.0f32; rows * nb * p], vec![0.0f32; o * nb * p]),
-        |(cols, tmp), (ci, ych)| conv2d_chunk(sh, &x[ci * nb * xsz..], w, b, ych, cols, tmp),
+        |(cols, tmp), (ci, ych)| conv2d_chunk(prec, sh, &x[ci * nb * xsz..], w, b, ych, cols, tmp),
     );
     y
 }
 
 /// (dx if wanted, dw, db).
 fn conv2d_bwd(
+    prec: Precision,
     sh: &ConvShape,
     x: &[f32],
     w: &[f32],
@@ -311,6 +325,7 @@ fn conv2d_bwd(
                 add_channel_sums(&mut acc.gb, gys, o, p, nbj);
                 // dW (o × rows) += gy (o × q) · colsᵀ (q × rows)
                 sgemm(
+                    prec,
                     o,
                     rows,
                     q,
@@ -323,6 +338,7 @@ fn conv2d_bwd(
                 if need_dx {
                     // dcols (rows × q) = Wᵀ (rows × o) · gy (o × q), then col2im.
                     sgemm(
+                        prec,
                         rows,
                         q,
                         o,
@@ -351,6 +367,7 @@ fn conv2d_bwd(
 #[derive(Clone, Copy, Debug)]
 pub struct Conv2dOp {
     pub stride: usize,
+    pub prec: Precision,
 }
 
 impl CustomOp3 for Conv2dOp {
@@ -372,6 +389,7 @@ impl CustomOp3 for Conv2dOp {
             bail!("reverie conv2d: bias {:?} for {} outputs", lb.dims(), sh.o);
         }
         let y = conv2d_fwd(
+            self.prec,
             &sh,
             cpu_slice(sx, lx)?,
             cpu_slice(sw, lw)?,
@@ -393,7 +411,7 @@ impl CustomOp3 for Conv2dOp {
         let need_dx = x.track_op();
         let (dx, dw, db) = with_f32(x, |xs| {
             with_f32(w, |ws| {
-                with_f32(gy, |gs| conv2d_bwd(&sh, xs, ws, gs, need_dx))
+                with_f32(gy, |gs| conv2d_bwd(self.prec, &sh, xs, ws, gs, need_dx))
             })
         })???;
         let dx = match dx {
@@ -446,7 +464,7 @@ fn convt_shape(x: &[usize], w: &[usize], stride: usize) -> Result<ConvTShape> {
     Ok(ConvTShape { n, ci, h, w: wd, g })
 }
 
-fn convt_fwd(sh: &ConvTShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
+fn convt_fwd(prec: Precision, sh: &ConvTShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
     let (n, ci, g) = (sh.n, sh.ci, sh.g);
     let pin = sh.h * sh.w;
     let (rows, ysz, plane) = (g.rows(), g.big(), g.h * g.w);
@@ -465,7 +483,17 @@ fn convt_fwd(sh: &ConvTShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
                 &xg[..ci * q]
             };
             // cols (rows × q) = Wᵀ (rows × ci) · x (ci × q)
-            sgemm(rows, q, ci, cols, q, false, Mat::t(w, rows), Mat::rm(xm, q));
+            sgemm(
+                prec,
+                rows,
+                q,
+                ci,
+                cols,
+                q,
+                false,
+                Mat::t(w, rows),
+                Mat::rm(xm, q),
+            );
             for j in 0..nbj {
                 let yj = &mut ych[j * ysz..(j + 1) * ysz];
                 for (c, pl) in yj.chunks_mut(plane).enumerate() {
@@ -479,6 +507,7 @@ fn convt_fwd(sh: &ConvTShape, x: &[f32], w: &[f32], b: &[f32]) -> Vec<f32> {
 }
 
 fn convt_bwd(
+    prec: Precision,
     sh: &ConvTShape,
     x: &[f32],
     w: &[f32],
@@ -528,6 +557,7 @@ fn convt_bwd(
                 };
                 // dW (ci × rows) += x (ci × q) · gcolsᵀ (q × rows)
                 sgemm(
+                    prec,
                     ci,
                     rows,
                     q,
@@ -543,6 +573,7 @@ fn convt_bwd(
                     // dx (ci × q) = W (ci × rows) · gcols (rows × q)
                     let out: &mut [f32] = if nbj == 1 { dxs } else { &mut acc.c[..ci * q] };
                     sgemm(
+                        prec,
                         ci,
                         q,
                         rows,
@@ -568,6 +599,7 @@ fn convt_bwd(
 #[derive(Clone, Copy, Debug)]
 pub struct ConvTranspose2dOp {
     pub stride: usize,
+    pub prec: Precision,
 }
 
 impl CustomOp3 for ConvTranspose2dOp {
@@ -593,6 +625,7 @@ impl CustomOp3 for ConvTranspose2dOp {
             );
         }
         let y = convt_fwd(
+            self.prec,
             &sh,
             cpu_slice(sx, lx)?,
             cpu_slice(sw, lw)?,
@@ -614,7 +647,7 @@ impl CustomOp3 for ConvTranspose2dOp {
         let need_dx = x.track_op();
         let (dx, dw, db) = with_f32(x, |xs| {
             with_f32(w, |ws| {
-                with_f32(gy, |gs| convt_bwd(&sh, xs, ws, gs, need_dx))
+                with_f32(gy, |gs| convt_bwd(self.prec, &sh, xs, ws, gs, need_dx))
             })
         })???;
         let dx = match dx {
@@ -633,21 +666,33 @@ impl CustomOp3 for ConvTranspose2dOp {
     }
 }
 
-/// conv2d (no padding) + bias through the im2col/GEMM kernel; f32 CPU tensors only (others
-/// go through candle).
-pub fn conv2d(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+/// conv2d (no padding) + bias through the im2col/GEMM kernel, its products at precision
+/// `prec`; f32 CPU tensors only (others go through candle).
+pub fn conv2d(
+    prec: Precision,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+) -> Result<Tensor> {
     let x = x.contiguous()?;
     let w = w.contiguous()?;
     let b = b.contiguous()?;
-    x.apply_op3(&w, &b, Conv2dOp { stride })
+    x.apply_op3(&w, &b, Conv2dOp { stride, prec })
 }
 
 /// conv_transpose2d (no padding, no output padding) + bias through the col2im/GEMM kernel.
-pub fn conv_transpose2d(x: &Tensor, w: &Tensor, b: &Tensor, stride: usize) -> Result<Tensor> {
+pub fn conv_transpose2d(
+    prec: Precision,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stride: usize,
+) -> Result<Tensor> {
     let x = x.contiguous()?;
     let w = w.contiguous()?;
     let b = b.contiguous()?;
-    x.apply_op3(&w, &b, ConvTranspose2dOp { stride })
+    x.apply_op3(&w, &b, ConvTranspose2dOp { stride, prec })
 }
 
 #[cfg(test)]
@@ -669,9 +714,19 @@ mod tests {
 
     type Case = (usize, usize, usize, usize, usize, usize, usize);
 
-    fn check(transpose: bool, cases: &[Case]) -> Result<()> {
+    fn round16(t: &Tensor) -> Result<Tensor> {
+        let v: Vec<f32> = t.flatten_all()?.to_vec1::<f32>()?;
+        let v: Vec<f32> = v.into_iter().map(crate::precision::round_bf16).collect();
+        Tensor::from_vec(v, t.dims(), t.device())
+    }
+
+    /// The kernel at `prec` against candle's f32 conv; at bf16, against candle's conv of the
+    /// rounded x and w, with the rounded output gradient for dx and dw (db sums it unrounded).
+    fn check(transpose: bool, prec: Precision, cases: &[Case]) -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(if transpose { 21 } else { 20 });
+        let bf16 = prec == Precision::Bf16;
+        let r16 = |t: &Tensor| if bf16 { round16(t) } else { Ok(t.clone()) };
         // (n, cin, h, w, cout, k, stride)
         for &(n, ci, h, wd, co, k, s) in cases {
             let x = Var::from_tensor(&rng.normal_tensor((n, ci, h, wd), &dev)?)?;
@@ -682,22 +737,30 @@ mod tests {
             };
             let w = Var::from_tensor(&rng.normal_tensor(wshape, &dev)?)?;
             let b = Var::from_tensor(&rng.normal_tensor(co, &dev)?)?;
+            let (xr, wr) = (Var::from_tensor(&r16(&x)?)?, Var::from_tensor(&r16(&w)?)?);
             let (fast, refr) = if transpose {
                 (
-                    conv_transpose2d(&x, &w, &b, s)?,
-                    reference_convt(&x, &w, &b, s)?,
+                    conv_transpose2d(prec, &x, &w, &b, s)?,
+                    reference_convt(&xr, &wr, &b, s)?,
                 )
             } else {
-                (conv2d(&x, &w, &b, s)?, reference_conv(&x, &w, &b, s)?)
+                (
+                    conv2d(prec, &x, &w, &b, s)?,
+                    reference_conv(&xr, &wr, &b, s)?,
+                )
             };
-            let what = format!("transpose={transpose} case {:?}", (n, ci, h, wd, co, k, s));
+            let what = format!(
+                "{prec} transpose={transpose} case {:?}",
+                (n, ci, h, wd, co, k, s)
+            );
             assert_close(&format!("{what} forward"), &fast, &refr, 1e-5)?;
             let r = rng.normal_tensor(fast.dims(), &dev)?;
             let gf = grads_of(&(fast * &r)?, &[&x, &w, &b])?;
-            let gr = grads_of(&(refr * &r)?, &[&x, &w, &b])?;
-            for (i, name) in ["dx", "dw", "db"].iter().enumerate() {
-                assert_close(&format!("{what} {name}"), &gf[i], &gr[i], 1e-5)?;
-            }
+            let gr = grads_of(&(refr * r16(&r)?)?, &[&xr, &wr])?;
+            assert_close(&format!("{what} dx"), &gf[0], &gr[0], 1e-5)?;
+            assert_close(&format!("{what} dw"), &gf[1], &gr[1], 1e-5)?;
+            let db = r.sum((0, 2, 3))?;
+            assert_close(&format!("{what} db"), &gf[2], &db, 1e-5)?;
         }
         Ok(())
     }
@@ -706,6 +769,7 @@ mod tests {
     fn kernels_conv2d_matches_candle_forward_and_backward() -> Result<()> {
         check(
             false,
+            Precision::Fp32,
             &[
                 (1, 1, 4, 4, 1, 4, 2),
                 (3, 3, 17, 13, 5, 4, 2),
@@ -721,6 +785,7 @@ mod tests {
     fn kernels_conv_transpose2d_matches_candle_forward_and_backward() -> Result<()> {
         check(
             true,
+            Precision::Fp32,
             &[
                 (1, 1, 1, 1, 1, 1, 1),
                 (3, 7, 1, 1, 4, 5, 2), // the decoder's 1×1 input
@@ -733,17 +798,36 @@ mod tests {
     }
 
     #[test]
+    fn kernels_conv_bf16_products_round_their_operands() -> Result<()> {
+        // One sample per chunk (the unpacked product), several, and the decoder's 1×1 input.
+        check(
+            false,
+            Precision::Bf16,
+            &[(1, 3, 17, 13, 5, 4, 2), (40, 6, 6, 6, 9, 4, 2)],
+        )?;
+        check(
+            true,
+            Precision::Bf16,
+            &[(3, 7, 1, 1, 4, 5, 2), (70, 5, 2, 2, 3, 6, 2)],
+        )
+    }
+
+    #[test]
     fn kernels_conv_skips_the_gradient_of_an_untracked_input() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(22);
         let x = rng.normal_tensor((2, 3, 10, 10), &dev)?; // plain tensor: no graph
         let w = Var::from_tensor(&rng.normal_tensor((4, 3, 4, 4), &dev)?)?;
         let b = Var::from_tensor(&rng.normal_tensor(4, &dev)?)?;
-        let g = conv2d(&x, &w, &b, 2)?.sum_all()?.backward()?;
+        let g = conv2d(Precision::Fp32, &x, &w, &b, 2)?
+            .sum_all()?
+            .backward()?;
         assert!(g.get(&x).is_none());
         assert!(g.get(&w).is_some() && g.get(&b).is_some());
         let wt = Var::from_tensor(&rng.normal_tensor((3, 4, 4, 4), &dev)?)?;
-        let g = conv_transpose2d(&x, &wt, &b, 2)?.sum_all()?.backward()?;
+        let g = conv_transpose2d(Precision::Fp32, &x, &wt, &b, 2)?
+            .sum_all()?
+            .backward()?;
         assert!(g.get(&x).is_none());
         assert!(g.get(&wt).is_some());
         Ok(())

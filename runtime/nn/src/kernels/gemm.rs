@@ -3,6 +3,14 @@
 //!
 //! Matrices are described by (row stride, column stride) in elements, so transposed operands
 //! cost nothing: `Aᵀ` of a row-major (k×m) `a` is `rs = 1, cs = m`.
+//!
+//! Every product takes a [`Precision`]: with `Bf16` both operands are rounded to bfloat16 first
+//! (into per-thread buffers that grow once; a [`PackedB`] is rounded when packed) and the sums
+//! run in f32 (crate::precision).
+
+use std::cell::RefCell;
+
+use crate::precision::{round_bf16, round_in_place, Precision};
 
 /// A strided read-only matrix view.
 #[derive(Clone, Copy)]
@@ -42,11 +50,42 @@ fn check(len: usize, rows: usize, cols: usize, rs: usize, cs: usize, what: &str)
     );
 }
 
+thread_local! {
+    /// This thread's buffers for bf16-rounded operands (lhs, rhs).
+    static ROUNDED: [RefCell<Vec<f32>>; 2] = const { [RefCell::new(Vec::new()), RefCell::new(Vec::new())] };
+}
+
+/// Runs `f` on `m` (rows × cols) rounded to bf16, row-major and contiguous, in this thread's
+/// buffer `slot` (a fresh one if that buffer is in use: a rayon worker waiting inside a product
+/// may run another).
+fn rounded<R>(slot: usize, m: Mat<'_>, rows: usize, cols: usize, f: impl FnOnce(&[f32]) -> R) -> R {
+    let fill = |buf: &mut Vec<f32>| {
+        buf.resize(rows * cols, 0.0);
+        for (i, row) in buf.chunks_exact_mut(cols.max(1)).take(rows).enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v = round_bf16(m.data[i * m.rs + j * m.cs]);
+            }
+        }
+    };
+    ROUNDED.with(|bufs| match bufs[slot].try_borrow_mut() {
+        Ok(mut buf) => {
+            fill(&mut buf);
+            f(&buf[..rows * cols])
+        }
+        Err(_) => {
+            let mut buf = Vec::new();
+            fill(&mut buf);
+            f(&buf)
+        }
+    })
+}
+
 /// `dst (m×n) = [dst +] a (m×k) · b (k×n)`, single-threaded (callers parallelise over batch
 /// chunks: on two vCPUs, two nested pools only fight; reference/candle.md §6.2).
 /// `dst` is row-major with leading dimension `ld`.
 #[allow(clippy::too_many_arguments)]
 pub fn sgemm(
+    prec: Precision,
     m: usize,
     n: usize,
     k: usize,
@@ -56,7 +95,7 @@ pub fn sgemm(
     a: Mat<'_>,
     b: Mat<'_>,
 ) {
-    sgemm_with(m, n, k, dst, ld, accumulate, a, b, 1)
+    sgemm_with(prec, m, n, k, dst, ld, accumulate, a, b, 1)
 }
 
 /// Minimum multiply-adds before [`sgemm_par`] splits a GEMM over threads.
@@ -66,6 +105,7 @@ const PAR_MACS: usize = 1 << 22;
 /// inside a parallel loop).
 #[allow(clippy::too_many_arguments)]
 pub fn sgemm_par(
+    prec: Precision,
     m: usize,
     n: usize,
     k: usize,
@@ -80,11 +120,12 @@ pub fn sgemm_par(
     } else {
         1
     };
-    sgemm_with(m, n, k, dst, ld, accumulate, a, b, t)
+    sgemm_with(prec, m, n, k, dst, ld, accumulate, a, b, t)
 }
 
 #[allow(clippy::too_many_arguments)]
 fn sgemm_with(
+    prec: Precision,
     m: usize,
     n: usize,
     k: usize,
@@ -109,6 +150,14 @@ fn sgemm_with(
     }
     check(a.data.len(), m, k, a.rs, a.cs, "lhs");
     check(b.data.len(), k, n, b.rs, b.cs, "rhs");
+    if prec == Precision::Bf16 {
+        return rounded(0, a, m, k, |a| {
+            rounded(1, b, k, n, |b| {
+                let (a, b) = (Mat::rm(a, k), Mat::rm(b, n));
+                sgemm_with(Precision::Fp32, m, n, k, dst, ld, accumulate, a, b, threads)
+            })
+        });
+    }
     // SAFETY: every index the kernel touches, (i·rs + j·cs) for i < rows and j < cols, was
     // checked above to lie inside the corresponding slice; `dst` is borrowed mutably and so
     // cannot alias `a` or `b`.
@@ -149,6 +198,7 @@ fn sgemm_with(
 /// against 8-wide rows of `b`; on CPUs without them it falls back to [`sgemm`].
 #[allow(clippy::too_many_arguments)]
 pub fn sgemm_unpacked(
+    prec: Precision,
     m: usize,
     n: usize,
     k: usize,
@@ -161,6 +211,15 @@ pub fn sgemm_unpacked(
 ) {
     if m == 0 || n == 0 || k == 0 {
         return;
+    }
+    if prec == Precision::Bf16 {
+        check(a.len(), m, k, lda, 1, "lhs");
+        check(b.len(), k, n, ldb, 1, "rhs");
+        return rounded(0, Mat::rm(a, lda), m, k, |a| {
+            rounded(1, Mat::rm(b, ldb), k, n, |b| {
+                sgemm_unpacked(Precision::Fp32, m, n, k, dst, ld, a, k, b, n)
+            })
+        });
     }
     #[cfg(target_arch = "x86_64")]
     if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
@@ -186,7 +245,17 @@ pub fn sgemm_unpacked(
         };
         return;
     }
-    sgemm(m, n, k, dst, ld, true, Mat::rm(a, lda), Mat::rm(b, ldb));
+    sgemm(
+        prec,
+        m,
+        n,
+        k,
+        dst,
+        ld,
+        true,
+        Mat::rm(a, lda),
+        Mat::rm(b, ldb),
+    );
 }
 
 /// Columns per panel of the AVX2 tiles (two 8-lane vectors).
@@ -207,22 +276,26 @@ pub struct PackedB {
     data: Vec<f32>,
     k: usize,
     n: usize,
+    /// The products' precision: with bf16, `b` is rounded here and `a` per product.
+    prec: Precision,
 }
 
 impl PackedB {
-    /// `b` packed, or None on CPUs without AVX2 and FMA (whose products use [`sgemm`]).
-    pub fn new(b: &[f32], k: usize, n: usize) -> Option<Self> {
+    /// `b` packed for products of precision `prec`, or None on CPUs without AVX2 and FMA (whose
+    /// products use [`sgemm`]).
+    pub fn new(b: &[f32], k: usize, n: usize, prec: Precision) -> Option<Self> {
         #[cfg(target_arch = "x86_64")]
         if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             let mut p = PackedB {
                 data: vec![0.0; n.div_ceil(PANEL) * PANEL * k],
                 k,
                 n,
+                prec,
             };
             p.pack(b);
             return Some(p);
         }
-        let _ = (b, k, n);
+        let _ = (b, k, n, prec);
         None
     }
 
@@ -240,6 +313,9 @@ impl PackedB {
             for (row, src) in panel.chunks_exact_mut(PANEL).zip(b.chunks_exact(n)) {
                 row[..w].copy_from_slice(&src[c0..c0 + w]);
                 row[w..].fill(0.0);
+                if self.prec == Precision::Bf16 {
+                    round_in_place(&mut row[..w]);
+                }
             }
         }
     }
@@ -261,7 +337,6 @@ pub fn sgemm_prepacked(
     row0: usize,
     kk: usize,
 ) {
-    use rayon::prelude::*;
     let n = b.n;
     assert!(
         row0 + kk <= b.k,
@@ -274,6 +349,28 @@ pub fn sgemm_prepacked(
     }
     check(dst.len(), m, n, ld, 1, "dst");
     check(a.len(), m, kk, lda, 1, "lhs");
+    if b.prec == Precision::Bf16 {
+        return rounded(0, Mat::rm(a, lda), m, kk, |a| {
+            prepacked_blocks(m, dst, ld, a, kk, b, row0, kk)
+        });
+    }
+    prepacked_blocks(m, dst, ld, a, lda, b, row0, kk)
+}
+
+/// [`sgemm_prepacked`] after its checks, `a` already rounded where `b` is bf16.
+#[allow(clippy::too_many_arguments)]
+fn prepacked_blocks(
+    m: usize,
+    dst: &mut [f32],
+    ld: usize,
+    a: &[f32],
+    lda: usize,
+    b: &PackedB,
+    row0: usize,
+    kk: usize,
+) {
+    use rayon::prelude::*;
+    let n = b.n;
     let (dst, a) = (&mut dst[..(m - 1) * ld + n], &a[..(m - 1) * lda + kk]);
     let block = |(d, a): (&mut [f32], &[f32])| {
         let rows = d.len().div_ceil(ld);
@@ -544,7 +641,7 @@ mod tests {
             let b = rng.normal_vec(k * ldb);
             let want = naive(m, n, k, Mat::rm(&a, lda), Mat::rm(&b, ldb));
             let mut got = vec![0.5f32; m * ld];
-            sgemm_unpacked(m, n, k, &mut got, ld, &a, lda, &b, ldb);
+            sgemm_unpacked(Precision::Fp32, m, n, k, &mut got, ld, &a, lda, &b, ldb);
             for i in 0..m {
                 for j in 0..ld {
                     let g = got[i * ld + j];
@@ -574,11 +671,11 @@ mod tests {
                 let bm = if tb { Mat::t(&b, k) } else { Mat::rm(&b, n) };
                 let want = naive(m, n, k, am, bm);
                 let mut got = vec![1.0f32; m * n];
-                sgemm(m, n, k, &mut got, n, true, am, bm);
+                sgemm(Precision::Fp32, m, n, k, &mut got, n, true, am, bm);
                 for (g, w) in got.iter().zip(&want) {
                     assert!((g - 1.0 - w).abs() < 1e-4 * (1.0 + w.abs()), "{g} vs {w}");
                 }
-                sgemm(m, n, k, &mut got, n, false, am, bm);
+                sgemm(Precision::Fp32, m, n, k, &mut got, n, false, am, bm);
                 for (g, w) in got.iter().zip(&want) {
                     assert!((g - w).abs() < 1e-4 * (1.0 + w.abs()), "{g} vs {w}");
                 }
@@ -603,7 +700,8 @@ mod tests {
                 (400, 100, 130, 0, 130),
                 (537, 40, 300, 44, 256),
             ] {
-                let Some(mut packed) = PackedB::new(&vec![0.0; k * n], k, n) else {
+                let Some(mut packed) = PackedB::new(&vec![0.0; k * n], k, n, Precision::Fp32)
+                else {
                     return; // no AVX2/FMA: products use sgemm
                 };
                 let b = rng.normal_vec(k * n);
@@ -628,6 +726,75 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// Each bf16 entry point computes the product of the rounded operands (what AMX's
+    /// `tdpbf16ps` computes): against a float64 product of those operands within f32
+    /// accumulation error, and off the f32 product by bf16's rounding (relative ~2^-9 per
+    /// operand, summed over k in quadrature).
+    #[test]
+    fn kernels_bf16_products_are_products_of_rounded_operands() {
+        let mut rng = Rng::new(14);
+        let (m, n, k) = (37, 45, 300);
+        let a = rng.normal_vec(m * k);
+        let b = rng.normal_vec(k * n);
+        let ra: Vec<f32> = a.iter().map(|&v| round_bf16(v)).collect();
+        let rb: Vec<f32> = b.iter().map(|&v| round_bf16(v)).collect();
+        let want = naive(m, n, k, Mat::rm(&ra, k), Mat::rm(&rb, n));
+        let exact = naive(m, n, k, Mat::rm(&a, k), Mat::rm(&b, n));
+        let mut outs = Vec::new();
+        let mut got = vec![0.0f32; m * n];
+        sgemm(
+            Precision::Bf16,
+            m,
+            n,
+            k,
+            &mut got,
+            n,
+            false,
+            Mat::rm(&a, k),
+            Mat::rm(&b, n),
+        );
+        outs.push(("sgemm", got));
+        // Transposed views round the same elements.
+        let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
+        let mut got = vec![0.0f32; m * n];
+        sgemm_par(
+            Precision::Bf16,
+            m,
+            n,
+            k,
+            &mut got,
+            n,
+            false,
+            Mat::t(&at, m),
+            Mat::rm(&b, n),
+        );
+        outs.push(("sgemm_par, transposed lhs", got));
+        let mut got = vec![0.0f32; m * n];
+        sgemm_unpacked(Precision::Bf16, m, n, k, &mut got, n, &a, k, &b, n);
+        outs.push(("sgemm_unpacked", got));
+        if let Some(p) = PackedB::new(&b, k, n, Precision::Bf16) {
+            let mut got = vec![0.0f32; m * n];
+            sgemm_prepacked(m, &mut got, n, &a, k, &p, 0, k);
+            outs.push(("sgemm_prepacked", got));
+        }
+        let scale = (k as f32).sqrt();
+        for (what, got) in outs {
+            let (mut d_rounded, mut d_exact) = (0.0f32, 0.0f32);
+            for ((g, w), e) in got.iter().zip(&want).zip(&exact) {
+                d_rounded = d_rounded.max((g - w).abs());
+                d_exact = d_exact.max((g - e).abs());
+            }
+            assert!(
+                d_rounded < 1e-5 * scale,
+                "{what}: {d_rounded} from the rounded product"
+            );
+            assert!(
+                d_exact > 1e-3 && d_exact < 0.05 * scale,
+                "{what}: {d_exact} from the f32 product (bf16 rounding expected)"
+            );
         }
     }
 }

@@ -8,6 +8,8 @@
 //! Mostly-zero inputs (the one-hot latents: 32 of 1024 entries are 1) take a sparse path in the
 //! forward and in dw: a sum of the weight rows of the nonzeros. In a recurrent scan,
 //! [`ScanGrads`] defers dw and db of all steps to one GEMM at the end of the backward pass.
+//! Every product, forward and backward, runs at the op's [`Precision`] (bf16: both operands
+//! rounded, the sparse path's weight rows too).
 
 use std::sync::{Arc, Mutex};
 
@@ -15,6 +17,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape,
 
 use super::gemm::{sgemm_par, Mat};
 use super::{cpu_slice, from_vec, with_f32};
+use crate::precision::{round_bf16, Precision};
 
 fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
     match (x, w) {
@@ -54,47 +57,87 @@ fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
     Some((starts, cols))
 }
 
+/// y += a·x, both factors rounded to bf16 first at `Bf16`.
 #[inline(always)]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (o, &v) in y.iter_mut().zip(x) {
-        *o += a * v;
+fn axpy(prec: Precision, y: &mut [f32], a: f32, x: &[f32]) {
+    match prec {
+        Precision::Fp32 => {
+            for (o, &v) in y.iter_mut().zip(x) {
+                *o += a * v;
+            }
+        }
+        Precision::Bf16 => {
+            let a = round_bf16(a);
+            for (o, &v) in y.iter_mut().zip(x) {
+                *o += a * round_bf16(v);
+            }
+        }
     }
 }
 
-fn forward(x: &[f32], w: &[f32], b: Option<&[f32]>, m: usize, k: usize, n: usize) -> Vec<f32> {
+#[allow(clippy::too_many_arguments)]
+fn forward(
+    prec: Precision,
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    m: usize,
+    k: usize,
+    n: usize,
+) -> Vec<f32> {
     let mut y = vec![0.0f32; m * n];
     if let Some(b) = b {
         for row in y.chunks_exact_mut(n) {
             row.copy_from_slice(b);
         }
     }
-    add_matmul(&mut y, b.is_some(), x, w, m, k, n);
+    add_matmul(prec, &mut y, b.is_some(), x, w, m, k, n);
     y
 }
 
 /// y (m, n) += x @ w; `acc` false means y holds zeros (the GEMM then need not read it).
-fn add_matmul(y: &mut [f32], acc: bool, x: &[f32], w: &[f32], m: usize, k: usize, n: usize) {
+#[allow(clippy::too_many_arguments)]
+fn add_matmul(
+    prec: Precision,
+    y: &mut [f32],
+    acc: bool,
+    x: &[f32],
+    w: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+) {
     if let Some((starts, cols)) = sparsity(x, m, k) {
         for (i, yr) in y.chunks_exact_mut(n).enumerate() {
             for &j in &cols[starts[i]..starts[i + 1]] {
                 let j = j as usize;
-                axpy(yr, x[i * k + j], &w[j * n..(j + 1) * n]);
+                axpy(prec, yr, x[i * k + j], &w[j * n..(j + 1) * n]);
             }
         }
         return;
     }
-    sgemm_par(m, n, k, y, n, acc, Mat::rm(x, k), Mat::rm(w, n));
+    sgemm_par(prec, m, n, k, y, n, acc, Mat::rm(x, k), Mat::rm(w, n));
 }
 
 type Grads = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
 /// dx = gy·wᵀ (gy contiguous).
-fn grad_x(x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
+fn grad_x(prec: Precision, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
     let (m, k, n) = dims(x.dims(), w.dims())?;
     let v = with_f32(w, |ws| {
         with_f32(gy, |gs| {
             let mut dx = vec![0.0f32; m * k];
-            sgemm_par(m, k, n, &mut dx, k, false, Mat::rm(gs, n), Mat::t(ws, n));
+            sgemm_par(
+                prec,
+                m,
+                k,
+                n,
+                &mut dx,
+                k,
+                false,
+                Mat::rm(gs, n),
+                Mat::t(ws, n),
+            );
             dx
         })
     })??;
@@ -102,7 +145,7 @@ fn grad_x(x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
 }
 
 /// dw = xᵀ·gy (gy contiguous), over the nonzeros only when x is sparse.
-fn grad_w(x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
+fn grad_w(prec: Precision, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
     let (m, k, n) = dims(x.dims(), w.dims())?;
     let v = with_f32(x, |xs| {
         with_f32(gy, |gs| {
@@ -112,11 +155,21 @@ fn grad_w(x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor> {
                 for (i, gr) in gs.chunks_exact(n).enumerate() {
                     for &j in &cols[starts[i]..starts[i + 1]] {
                         let j = j as usize;
-                        axpy(&mut dw[j * n..(j + 1) * n], xs[i * k + j], gr);
+                        axpy(prec, &mut dw[j * n..(j + 1) * n], xs[i * k + j], gr);
                     }
                 }
             } else {
-                sgemm_par(k, n, m, &mut dw, n, false, Mat::t(xs, k), Mat::rm(gs, n));
+                sgemm_par(
+                    prec,
+                    k,
+                    n,
+                    m,
+                    &mut dw,
+                    n,
+                    false,
+                    Mat::t(xs, k),
+                    Mat::rm(gs, n),
+                );
             }
             dw
         })
@@ -139,10 +192,16 @@ fn grad_b(b: &Tensor, gy: &Tensor) -> Result<Tensor> {
     from_vec(v, b.dims(), b)
 }
 
-fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<Grads> {
+fn backward(
+    prec: Precision,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    gy: &Tensor,
+) -> Result<Grads> {
     let gy = gy.contiguous()?;
-    let dx = x.track_op().then(|| grad_x(x, w, &gy)).transpose()?;
-    let dw = w.track_op().then(|| grad_w(x, w, &gy)).transpose()?;
+    let dx = x.track_op().then(|| grad_x(prec, x, w, &gy)).transpose()?;
+    let dw = w.track_op().then(|| grad_w(prec, x, w, &gy)).transpose()?;
     let db = match b {
         Some(b) if b.track_op() => Some(grad_b(b, &gy)?),
         _ => None,
@@ -155,8 +214,11 @@ fn backward(x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<G
 /// computes dw = Xᵀ·GY and db over all T·B rows at once: one GEMM instead of T skinny ones
 /// (inner dimension B), and one gradient buffer instead of candle's zeros + out-of-place add
 /// per step. Every step's output must reach the loss, or the set never completes.
-#[derive(Clone, Debug, Default)]
-pub struct ScanGrads(Arc<Mutex<ScanStash>>);
+#[derive(Clone, Debug)]
+pub struct ScanGrads {
+    stash: Arc<Mutex<ScanStash>>,
+    prec: Precision,
+}
 
 #[derive(Debug, Default)]
 struct ScanStash {
@@ -167,23 +229,28 @@ struct ScanStash {
 }
 
 impl ScanGrads {
-    pub fn new() -> Self {
-        Self::default()
+    /// For the products of one scan at precision `prec`.
+    pub fn new(prec: Precision) -> Self {
+        ScanGrads {
+            stash: Arc::default(),
+            prec,
+        }
     }
 
     fn stash(&self) -> std::sync::MutexGuard<'_, ScanStash> {
-        self.0.lock().unwrap_or_else(|e| e.into_inner())
+        self.stash.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// One step, `x @ w (+ b)` for a 2-D x.
     pub fn step(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
         self.stash().uses += 1;
-        apply(x, w, b, Some(self.clone()))
+        apply(self.prec, x, w, b, Some(self.clone()))
     }
 
     fn backward(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>, gy: &Tensor) -> Result<Grads> {
+        let prec = self.prec;
         let gy = gy.contiguous()?;
-        let dx = x.track_op().then(|| grad_x(x, w, &gy)).transpose()?;
+        let dx = x.track_op().then(|| grad_x(prec, x, w, &gy)).transpose()?;
         let want_b = b.is_some_and(|b| b.track_op());
         if !w.track_op() && !want_b {
             return Ok((dx, None, None));
@@ -200,7 +267,10 @@ impl ScanGrads {
             st.gys.clear();
             all
         };
-        let dw = w.track_op().then(|| grad_w(&xs, w, &gys)).transpose()?;
+        let dw = w
+            .track_op()
+            .then(|| grad_w(prec, &xs, w, &gys))
+            .transpose()?;
         let db = match b {
             Some(b) if b.track_op() => Some(grad_b(b, &gys)?),
             _ => None,
@@ -212,6 +282,7 @@ impl ScanGrads {
 /// `x @ w` (x (m, k), w (k, n)); a step of `scan` when set.
 #[derive(Clone, Debug)]
 struct MatmulOp {
+    prec: Precision,
     scan: Option<ScanGrads>,
 }
 
@@ -227,7 +298,15 @@ impl CustomOp2 for MatmulOp {
         lw: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (m, k, n) = dims(lx.dims(), lw.dims())?;
-        let y = forward(cpu_slice(sx, lx)?, cpu_slice(sw, lw)?, None, m, k, n);
+        let y = forward(
+            self.prec,
+            cpu_slice(sx, lx)?,
+            cpu_slice(sw, lw)?,
+            None,
+            m,
+            k,
+            n,
+        );
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
     }
     fn bwd(
@@ -239,7 +318,7 @@ impl CustomOp2 for MatmulOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = match &self.scan {
             Some(s) => s.backward(x, w, None, gy)?,
-            None => backward(x, w, None, gy)?,
+            None => backward(self.prec, x, w, None, gy)?,
         };
         Ok((dx, dw))
     }
@@ -248,6 +327,7 @@ impl CustomOp2 for MatmulOp {
 /// `x @ w + b` (b (n)); a step of `scan` when set.
 #[derive(Clone, Debug)]
 struct LinearOp {
+    prec: Precision,
     scan: Option<ScanGrads>,
 }
 
@@ -269,34 +349,43 @@ impl CustomOp3 for LinearOp {
             bail!("reverie linear: bias {:?} for {n} outputs", lb.dims());
         }
         let b = cpu_slice(sb, lb)?;
-        let y = forward(cpu_slice(sx, lx)?, cpu_slice(sw, lw)?, Some(b), m, k, n);
+        let (x, w) = (cpu_slice(sx, lx)?, cpu_slice(sw, lw)?);
+        let y = forward(self.prec, x, w, Some(b), m, k, n);
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
     }
     fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<Grads> {
         match &self.scan {
             Some(s) => s.backward(x, w, Some(b), gy),
-            None => backward(x, w, Some(b), gy),
+            None => backward(self.prec, x, w, Some(b), gy),
         }
     }
 }
 
-fn apply(x: &Tensor, w: &Tensor, b: Option<&Tensor>, scan: Option<ScanGrads>) -> Result<Tensor> {
+fn apply(
+    prec: Precision,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    scan: Option<ScanGrads>,
+) -> Result<Tensor> {
     let x = x.contiguous()?;
     let w = w.contiguous()?;
     match b {
-        Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp { scan }),
-        None => x.apply_op2(&w, MatmulOp { scan }),
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp { prec, scan }),
+        None => x.apply_op2(&w, MatmulOp { prec, scan }),
     }
 }
 
-/// `x @ w (+ b)` for a 2-D x and a (k, n) w.
-pub fn linear2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
-    apply(x, w, b, None)
+/// `x @ w (+ b)` for a 2-D x and a (k, n) w, its products at precision `prec`.
+pub fn linear2d(prec: Precision, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    apply(prec, x, w, b, None)
 }
 
 /// `[x1, x2] @ w` (columns concatenated) without materialising the concatenation.
 #[derive(Clone, Debug)]
-struct LinearCatOp;
+struct LinearCatOp {
+    prec: Precision,
+}
 
 impl CustomOp3 for LinearCatOp {
     fn name(&self) -> &'static str {
@@ -320,20 +409,30 @@ impl CustomOp3 for LinearCatOp {
         let w = cpu_slice(sw, lw)?;
         let (w1, w2) = w.split_at(k1 * n);
         let mut y = vec![0.0f32; m * n];
-        add_matmul(&mut y, false, cpu_slice(s1, l1)?, w1, m, k1, n);
-        add_matmul(&mut y, true, cpu_slice(s2, l2)?, w2, m, k2, n);
+        add_matmul(self.prec, &mut y, false, cpu_slice(s1, l1)?, w1, m, k1, n);
+        add_matmul(self.prec, &mut y, true, cpu_slice(s2, l2)?, w2, m, k2, n);
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
     }
     fn bwd(&self, x1: &Tensor, x2: &Tensor, w: &Tensor, _y: &Tensor, gy: &Tensor) -> Result<Grads> {
+        let prec = self.prec;
         let gy = gy.contiguous()?;
         let k1 = x1.dim(1)?;
         let w1 = w.narrow(0, 0, k1)?;
         let w2 = w.narrow(0, k1, x2.dim(1)?)?;
-        let dx1 = x1.track_op().then(|| grad_x(x1, &w1, &gy)).transpose()?;
-        let dx2 = x2.track_op().then(|| grad_x(x2, &w2, &gy)).transpose()?;
+        let dx1 = x1
+            .track_op()
+            .then(|| grad_x(prec, x1, &w1, &gy))
+            .transpose()?;
+        let dx2 = x2
+            .track_op()
+            .then(|| grad_x(prec, x2, &w2, &gy))
+            .transpose()?;
         let dw = w
             .track_op()
-            .then(|| Tensor::cat(&[grad_w(x1, &w1, &gy)?, grad_w(x2, &w2, &gy)?], 0))
+            .then(|| {
+                let (g1, g2) = (grad_w(prec, x1, &w1, &gy)?, grad_w(prec, x2, &w2, &gy)?);
+                Tensor::cat(&[g1, g2], 0)
+            })
             .transpose()?;
         Ok((dx1, dx2, dw))
     }
@@ -341,9 +440,9 @@ impl CustomOp3 for LinearCatOp {
 
 /// `[x1, x2] @ w` for 2-D x1 (m, k1), x2 (m, k2) and w (k1 + k2, n): each part takes its own
 /// path (a one-hot x1 the sparse one), and no gradient of the concatenation is formed.
-pub fn linear_cat2d(x1: &Tensor, x2: &Tensor, w: &Tensor) -> Result<Tensor> {
+pub fn linear_cat2d(prec: Precision, x1: &Tensor, x2: &Tensor, w: &Tensor) -> Result<Tensor> {
     x1.contiguous()?
-        .apply_op3(&x2.contiguous()?, &w.contiguous()?, LinearCatOp)
+        .apply_op3(&x2.contiguous()?, &w.contiguous()?, LinearCatOp { prec })
 }
 
 #[cfg(test)]
@@ -378,7 +477,7 @@ mod tests {
             let what = format!("{m}x{k}x{n} sparse={sparse}");
             let r = rng.normal_tensor((m, n), &dev)?;
             for bias in [false, true] {
-                let fast = linear2d(&x, &w, bias.then_some(b.as_tensor()))?;
+                let fast = linear2d(Precision::Fp32, &x, &w, bias.then_some(b.as_tensor()))?;
                 let mut refr = x.matmul(&w)?;
                 if bias {
                     refr = refr.broadcast_add(&b)?;
@@ -389,7 +488,7 @@ mod tests {
                 assert_close(&format!("{what} dx"), &gf[0], &gr[0], 1e-5)?;
                 assert_close(&format!("{what} dw"), &gf[1], &gr[1], 1e-5)?;
             }
-            let gf = grads_of(&(linear2d(&x, &w, Some(&b))? * &r)?, &[&b])?;
+            let gf = grads_of(&(linear2d(Precision::Fp32, &x, &w, Some(&b))? * &r)?, &[&b])?;
             let gr = grads_of(&(x.matmul(&w)?.broadcast_add(&b)? * &r)?, &[&b])?;
             assert_close(&format!("{what} db"), &gf[0], &gr[0], 1e-5)?;
         }
@@ -423,7 +522,7 @@ mod tests {
                     };
                     let y = match scan {
                         Some(s) => s.step(&x, &w, Some(&b))?,
-                        None => linear2d(&x, &w, Some(&b))?,
+                        None => linear2d(Precision::Fp32, &x, &w, Some(&b))?,
                     };
                     h = (y + e)?.tanh()?;
                     loss = (loss + h.sum_all()?)?;
@@ -431,7 +530,7 @@ mod tests {
                 Ok(loss)
             };
             let what = format!("{m}x{k}, {steps} steps");
-            let fast = run(Some(&ScanGrads::new()))?;
+            let fast = run(Some(&ScanGrads::new(Precision::Fp32)))?;
             let refr = run(None)?;
             assert_close(&format!("{what} loss"), &fast, &refr, 1e-6)?;
             let gf = grads_of(&fast, &[&h0, &big, &b])?;
@@ -458,7 +557,7 @@ mod tests {
             let x2 = Var::from_tensor(&rng.normal_tensor((m, k2), &dev)?)?;
             let w = Var::from_tensor(&rng.normal_tensor((k1 + k2, n), &dev)?)?;
             let r = rng.normal_tensor((m, n), &dev)?;
-            let fast = linear_cat2d(&x1, &x2, &w)?;
+            let fast = linear_cat2d(Precision::Fp32, &x1, &x2, &w)?;
             let refr = Tensor::cat(&[x1.as_tensor(), x2.as_tensor()], 1)?.matmul(&w)?;
             let what = format!("{m}x({k1}+{k2})x{n}");
             assert_close(&format!("{what} fwd"), &fast, &refr, 1e-5)?;
@@ -470,6 +569,52 @@ mod tests {
                 ("dw", &gf[2], &gr[2]),
             ] {
                 assert_close(&format!("{what} {name}"), f, r, 1e-5)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// At bf16, forward, dx and dw (dense and sparse paths, plain and scan) are the f32
+    /// products of the bf16-rounded operands: x and w forward, gy and w for dx, x and gy for dw.
+    #[test]
+    fn kernels_linear_bf16_products_round_their_operands() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(64);
+        let r16 = |t: &Tensor| -> Result<Tensor> {
+            let v: Vec<f32> = t.flatten_all()?.to_vec1::<f32>()?;
+            let v: Vec<f32> = v.into_iter().map(round_bf16).collect();
+            Tensor::from_vec(v, t.dims(), t.device())
+        };
+        for (m, k, n, sparse) in [(16, 300, 40, false), (40, 1224, 64, true)] {
+            let mut x = rng.normal_tensor((m, k), &dev)?;
+            if sparse {
+                let keep = rng.uniform_tensor((m, k), 0.0, 1.0, &dev)?.lt(0.03f32)?;
+                x = keep.where_cond(&x, &x.zeros_like()?)?;
+            }
+            let x = Var::from_tensor(&x)?;
+            let w = Var::from_tensor(&rng.normal_tensor((k, n), &dev)?)?;
+            let b = rng.normal_tensor(n, &dev)?;
+            let gy = rng.normal_tensor((m, n), &dev)?;
+            let (xr, wr, gyr) = (r16(&x)?, r16(&w)?, r16(&gy)?);
+            let what = format!("{m}x{k}x{n} sparse={sparse}");
+            for scan in [false, true] {
+                let y = if scan {
+                    ScanGrads::new(Precision::Bf16).step(&x, &w, Some(&b))?
+                } else {
+                    linear2d(Precision::Bf16, &x, &w, Some(&b))?
+                };
+                let want = xr.matmul(&wr)?.broadcast_add(&b)?;
+                assert_close(&format!("{what} scan={scan} fwd"), &y, &want, 1e-6)?;
+                let g = grads_of(&(y * &gy)?, &[&x, &w])?;
+                assert_close(&format!("{what} dx"), &g[0], &gyr.matmul(&wr.t()?)?, 1e-6)?;
+                assert_close(&format!("{what} dw"), &g[1], &xr.t()?.matmul(&gyr)?, 1e-6)?;
+                // And it is not the f32 product.
+                let f32_fwd = x.matmul(&w)?.broadcast_add(&b)?;
+                let d = (linear2d(Precision::Bf16, &x, &w, Some(&b))? - f32_fwd)?
+                    .abs()?
+                    .max_all()?
+                    .to_scalar::<f32>()?;
+                assert!(d > 1e-4, "{what}: bf16 forward equals the f32 one ({d})");
             }
         }
         Ok(())
@@ -492,11 +637,15 @@ mod tests {
         let mut rng = Rng::new(61);
         let x = Var::from_tensor(&rng.normal_tensor((4, 3), &dev)?)?;
         let w = rng.normal_tensor((3, 2), &dev)?; // frozen
-        let g = linear2d(&x, &w, None)?.sum_all()?.backward()?;
+        let g = linear2d(Precision::Fp32, &x, &w, None)?
+            .sum_all()?
+            .backward()?;
         assert!(g.get(&w).is_none() && g.get(&x).is_some());
         let xd = rng.normal_tensor((4, 3), &dev)?;
         let wv = Var::from_tensor(&w)?;
-        let g = linear2d(&xd, &wv, None)?.sum_all()?.backward()?;
+        let g = linear2d(Precision::Fp32, &xd, &wv, None)?
+            .sum_all()?
+            .backward()?;
         assert!(g.get(&xd).is_none() && g.get(&wv).is_some());
         Ok(())
     }

@@ -28,6 +28,7 @@ use super::math::{argmax, dispatch, ln_pos};
 use super::rnn::{gates_fwd, ln_fwd};
 use super::with_f32;
 use crate::layers::{Linear, LnGru, Mlp};
+use crate::precision::{round_in_place, Precision};
 use crate::rng::Rng;
 
 fn host(t: &Tensor) -> Result<Vec<f32>> {
@@ -50,13 +51,14 @@ pub(super) fn copy_into(t: &Tensor, dst: &mut [f32]) -> Result<()> {
 }
 
 /// A Linear's weights on the host: w (k × n) row-major, b (n), and w packed for the GEMM tiles
-/// (None on CPUs without AVX2 and FMA).
+/// (None on CPUs without AVX2 and FMA). At the Linear's bf16 precision, `w` is held rounded.
 #[derive(Clone, Debug)]
 pub struct Dense {
     pub w: Vec<f32>,
     pub b: Vec<f32>,
     pub k: usize,
     pub n: usize,
+    prec: Precision,
     packed: Option<PackedB>,
 }
 
@@ -67,19 +69,26 @@ impl Dense {
             Some(b) => host(b)?,
             None => vec![0.0; n],
         };
-        let w = host(&l.w)?;
+        let mut w = host(&l.w)?;
+        if l.prec == Precision::Bf16 {
+            round_in_place(&mut w);
+        }
         Ok(Dense {
-            packed: PackedB::new(&w, k, n),
+            packed: PackedB::new(&w, k, n, l.prec),
             w,
             b,
             k,
             n,
+            prec: l.prec,
         })
     }
 
-    /// Copies the weights of a Linear of the same shape (no allocation).
+    /// Copies the weights of a Linear of the same shape and precision (no allocation).
     pub fn copy_from(&mut self, l: &Linear) -> Result<()> {
         copy_into(&l.w, &mut self.w)?;
+        if self.prec == Precision::Bf16 {
+            round_in_place(&mut self.w);
+        }
         if let Some(p) = &mut self.packed {
             p.pack(&self.w);
         }
@@ -114,7 +123,17 @@ impl Dense {
             Some(p) => sgemm_prepacked(m, out, n, x, kk, p, row0, kk),
             None => {
                 let w = &self.w[row0 * n..(row0 + kk) * n];
-                sgemm_par(m, n, kk, out, n, true, Mat::rm(x, kk), Mat::rm(w, n));
+                sgemm_par(
+                    self.prec,
+                    m,
+                    n,
+                    kk,
+                    out,
+                    n,
+                    true,
+                    Mat::rm(x, kk),
+                    Mat::rm(w, n),
+                );
             }
         }
     }
