@@ -744,33 +744,14 @@ mod tests {
         let want = naive(m, n, k, Mat::rm(&ra, k), Mat::rm(&rb, n));
         let exact = naive(m, n, k, Mat::rm(&a, k), Mat::rm(&b, n));
         let mut outs = Vec::new();
+        let (bf, am, bm) = (Precision::Bf16, Mat::rm(&a, k), Mat::rm(&b, n));
         let mut got = vec![0.0f32; m * n];
-        sgemm(
-            Precision::Bf16,
-            m,
-            n,
-            k,
-            &mut got,
-            n,
-            false,
-            Mat::rm(&a, k),
-            Mat::rm(&b, n),
-        );
+        sgemm(bf, m, n, k, &mut got, n, false, am, bm);
         outs.push(("sgemm", got));
         // Transposed views round the same elements.
         let at: Vec<f32> = (0..k * m).map(|i| a[(i % m) * k + i / m]).collect();
         let mut got = vec![0.0f32; m * n];
-        sgemm_par(
-            Precision::Bf16,
-            m,
-            n,
-            k,
-            &mut got,
-            n,
-            false,
-            Mat::t(&at, m),
-            Mat::rm(&b, n),
-        );
+        sgemm_par(bf, m, n, k, &mut got, n, false, Mat::t(&at, m), bm);
         outs.push(("sgemm_par, transposed lhs", got));
         let mut got = vec![0.0f32; m * n];
         sgemm_unpacked(Precision::Bf16, m, n, k, &mut got, n, &a, k, &b, n);
