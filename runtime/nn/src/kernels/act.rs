@@ -15,7 +15,9 @@ use candle_core::{bail, Result};
 
 use super::conv::{conv2d_chunk, conv_shape, ConvShape};
 use super::math::{sigmoid, tanh};
-use super::plan::{copy_into, elu_inplace, sample_idx, Dense, DeterNet, MlpNet};
+use super::plan::{
+    block_rows, copy_into, elu_inplace, par_rows, sample_idx, Dense, DeterNet, MlpNet, SplitRows,
+};
 use crate::dist::TruncNormal;
 use crate::layers::{Conv2d, Linear, LnGru, Mlp};
 use crate::precision::Precision;
@@ -110,7 +112,8 @@ impl ActorNet {
 
     /// Actions `out` (m × A) on the features [one-hot(idx), deter] of m rows: the mean, or with
     /// `eps` (m × A standard normals) the sample μ + σ·ε clamped inside (−1, 1) as
-    /// [`TruncNormal`] samples. `s` is sized for at least m rows.
+    /// [`TruncNormal`] samples. `s` is sized for at least m rows. Large calls run in row blocks
+    /// over rayon's pool.
     #[allow(clippy::too_many_arguments)]
     pub fn act(
         &self,
@@ -122,30 +125,103 @@ impl ActorNet {
         s: &mut ActorScratch,
         out: &mut [f32],
     ) {
-        let a = self.mean.n;
-        let (mu, sd) = (&mut s.mu[..m * a], &mut s.sd[..m * a]);
-        let h = self
-            .mlp
-            .hidden_onehot(idx, deter, m, groups, classes, &mut s.h1, &mut s.h2);
-        self.mean.affine(h, m, mu);
-        match eps {
-            None => {
-                for (o, &v) in out.iter_mut().zip(&*mu) {
-                    *o = tanh(v);
+        let (a, u) = (self.mean.n, self.mlp.units());
+        let d = self.mlp.layers[0].k - groups * classes;
+        let rows = ActorRows {
+            widths: (groups, d, u, a),
+            idx: &idx[..m * groups],
+            deter: &deter[..m * d],
+            eps: eps.map(|e| &e[..m * a]),
+            h1: &mut s.h1[..m * u],
+            h2: &mut s.h2[..m * u],
+            mu: &mut s.mu[..m * a],
+            sd: &mut s.sd[..m * a],
+            out: &mut out[..m * a],
+        };
+        let macs = self.mlp.layers.iter().map(|l| l.k * l.n).sum::<usize>() + 2 * u * a;
+        par_rows(rows, m, block_rows(m, macs), &|b: ActorRows, m| {
+            let h = self
+                .mlp
+                .hidden_onehot(b.idx, b.deter, m, groups, classes, b.h1, b.h2);
+            self.mean.affine(h, m, b.mu);
+            match b.eps {
+                None => {
+                    for (o, &v) in b.out.iter_mut().zip(&*b.mu) {
+                        *o = tanh(v);
+                    }
+                }
+                Some(eps) => {
+                    self.std.affine(h, m, b.sd);
+                    let (lo, hi) = (
+                        (-1.0 + TruncNormal::EPS) as f32,
+                        (1.0 - TruncNormal::EPS) as f32,
+                    );
+                    let rows = b.out.iter_mut().zip(&*b.mu).zip(&*b.sd).zip(eps);
+                    for (((o, &m), &sv), &e) in rows {
+                        let sv = 2.0 * sigmoid(0.5 * sv) + self.min_std;
+                        *o = (tanh(m) + sv * e).clamp(lo, hi);
+                    }
                 }
             }
-            Some(eps) => {
-                self.std.affine(h, m, sd);
-                let (lo, hi) = (
-                    (-1.0 + TruncNormal::EPS) as f32,
-                    (1.0 - TruncNormal::EPS) as f32,
-                );
-                for (((o, &m), &sv), &e) in out.iter_mut().zip(&*mu).zip(&*sd).zip(eps) {
-                    let sv = 2.0 * sigmoid(0.5 * sv) + self.min_std;
-                    *o = (tanh(m) + sv * e).clamp(lo, hi);
-                }
+        });
+    }
+}
+
+/// The buffers of the actor's rows ([`ActorNet::act`]); widths (groups, deter, units, action).
+struct ActorRows<'a> {
+    widths: (usize, usize, usize, usize),
+    idx: &'a [u32],
+    deter: &'a [f32],
+    eps: Option<&'a [f32]>,
+    h1: &'a mut [f32],
+    h2: &'a mut [f32],
+    mu: &'a mut [f32],
+    sd: &'a mut [f32],
+    out: &'a mut [f32],
+}
+
+impl SplitRows for ActorRows<'_> {
+    fn split_rows(self, r: usize) -> (Self, Self) {
+        let (g, d, u, a) = self.widths;
+        let (idx, idx2) = self.idx.split_at(r * g);
+        let (deter, deter2) = self.deter.split_at(r * d);
+        let (eps, eps2) = match self.eps {
+            Some(e) => {
+                let (x, y) = e.split_at(r * a);
+                (Some(x), Some(y))
             }
-        }
+            None => (None, None),
+        };
+        let (h1, h12) = self.h1.split_at_mut(r * u);
+        let (h2, h22) = self.h2.split_at_mut(r * u);
+        let (mu, mu2) = self.mu.split_at_mut(r * a);
+        let (sd, sd2) = self.sd.split_at_mut(r * a);
+        let (out, out2) = self.out.split_at_mut(r * a);
+        let widths = self.widths;
+        (
+            ActorRows {
+                widths,
+                idx,
+                deter,
+                eps,
+                h1,
+                h2,
+                mu,
+                sd,
+                out,
+            },
+            ActorRows {
+                widths,
+                idx: idx2,
+                deter: deter2,
+                eps: eps2,
+                h1: h12,
+                h2: h22,
+                mu: mu2,
+                sd: sd2,
+                out: out2,
+            },
+        )
     }
 }
 
@@ -368,5 +444,51 @@ impl ActNet {
         sample_idx(logits, u, trans.classes, &mut s.stoch);
         s.zero_stoch = false;
         s.deter.copy_from_slice(next);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::{ParamStore, Vb};
+    use candle_core::Device;
+
+    #[test]
+    fn kernels_actor_gives_the_same_actions_on_any_number_of_threads() -> Result<()> {
+        // 300 rows of a 3×64 actor: above PAR_MACS, so 3 threads cut them into uneven blocks;
+        // the sampled actions must be bitwise those of one thread.
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(73);
+        let mut store = ParamStore::new();
+        let (g, cl, d, units, a, m) = (8, 16, 64, 64, 3, 300);
+        let mut vb = Vb::trainable(&mut store, &mut rng, &dev);
+        let mlp = Mlp::new(&mut vb.pp("h"), g * cl + d, units, 3, None)?;
+        let mean = Linear::new(&mut vb.pp("m"), units, a, true)?;
+        let std = Linear::new(&mut vb.pp("s"), units, a, true)?;
+        let net = ActorNet::new(&mlp, &mean, &std, 0.1)?;
+        let idx: Vec<u32> = (0..m * g).map(|_| rng.below(cl as u64) as u32).collect();
+        let deter = rng.normal_vec(m * d);
+        let eps = rng.normal_vec(m * a);
+        let act_on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a thread pool");
+            let mut s = ActorScratch::default();
+            s.ensure(&net, m);
+            let mut out = vec![0.0f32; m * a];
+            pool.install(|| net.act(&idx, &deter, m, (g, cl), Some(&eps), &mut s, &mut out));
+            let macs = net.mlp.layers.iter().map(|l| l.k * l.n).sum::<usize>() + 2 * units * a;
+            (out, pool.install(|| block_rows(m, macs)))
+        };
+        let ((one, rows1), (three, rows3)) = (act_on(1), act_on(3));
+        assert_eq!(
+            (rows1, rows3),
+            (300, 100),
+            "one block on 1 thread, three on 3"
+        );
+        assert!(one.iter().all(|v| v.is_finite() && v.abs() < 1.0));
+        assert_eq!(one, three);
+        Ok(())
     }
 }

@@ -99,7 +99,7 @@ pub fn sgemm(
 }
 
 /// Minimum multiply-adds before [`sgemm_par`] splits a GEMM over threads.
-const PAR_MACS: usize = 1 << 22;
+pub(super) const PAR_MACS: usize = 1 << 22;
 
 /// As [`sgemm`], but large products run on rayon's pool (for callers that are not already
 /// inside a parallel loop).

@@ -16,6 +16,7 @@ use std::sync::{Arc, Mutex};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::gemm::{sgemm_par, Mat};
+use super::math::dispatch;
 use super::{cpu_slice, from_vec, with_f32};
 use crate::precision::{round_bf16, Precision};
 
@@ -40,6 +41,17 @@ fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
         return None;
     }
     let budget = m * k / SPARSE_FRACTION;
+    // Count first, in a loop that vectorises: most inputs are dense and are turned down after a
+    // few rows without building any index.
+    let mut nonzeros = 0;
+    for row in x.chunks_exact(k) {
+        let mut c = 0;
+        count_nonzero(row, &mut c);
+        nonzeros += c;
+        if nonzeros > budget {
+            return None;
+        }
+    }
     let mut starts = Vec::with_capacity(m + 1);
     let mut cols = Vec::with_capacity(budget);
     for row in x.chunks_exact(k) {
@@ -49,13 +61,16 @@ fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
                 cols.push(j as u32);
             }
         }
-        if cols.len() > budget {
-            return None;
-        }
     }
     starts.push(cols.len());
     Some((starts, cols))
 }
+
+#[inline(always)]
+fn count_nonzero_body(x: &[f32], n: &mut usize) {
+    *n = x.iter().map(|&v| u32::from(v != 0.0)).sum::<u32>() as usize;
+}
+dispatch!(fn count_nonzero(x: &[f32], n: &mut usize) => count_nonzero_body);
 
 /// y += a·x, both factors rounded to bf16 first at `Bf16`.
 #[inline(always)]

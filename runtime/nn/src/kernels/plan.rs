@@ -19,11 +19,18 @@
 //! groups, so a Linear over [stoch, ·] is the sum of 32 weight rows plus a GEMM over the dense
 //! rest (img_in: 32 + 6 rows instead of 1030; the reward and critic's first layer: 32 rows + a
 //! 200-wide GEMM instead of 1224). That cuts the planner's multiply-adds by about 40%.
+//!
+//! With several threads, a step over many rows (the prior step, a head) is cut into one
+//! contiguous block of rows per thread and each block runs the whole step — GEMMs, the fused
+//! elementwise steps and the sampling — on its own ([`par_rows`]): only the GEMMs would spread
+//! over the pool otherwise, and the rest of the step would run on one thread between them.
+//! Every row's arithmetic is the same however the rows are cut, so results do not depend on
+//! the thread count.
 
 use candle_core::{Result, Tensor};
 
 use super::elu::elu1;
-use super::gemm::{sgemm_par, sgemm_prepacked, Mat, PackedB};
+use super::gemm::{sgemm_par, sgemm_prepacked, Mat, PackedB, PAR_MACS};
 use super::math::{argmax, dispatch, ln_pos};
 use super::rnn::{gates_fwd, ln_fwd};
 use super::with_f32;
@@ -145,6 +152,47 @@ impl Dense {
         }
         self.gemm_rows(x, m, 0, self.k, out);
     }
+}
+
+/// Row-indexed buffers that can be cut in two after a row (for [`par_rows`]).
+pub(super) trait SplitRows: Send + Sized {
+    fn split_rows(self, rows: usize) -> (Self, Self);
+}
+
+/// Fewest rows worth a block of their own.
+const MIN_BLOCK_ROWS: usize = 16;
+
+/// Rows per block for a step over m rows of `macs_per_row` multiply-adds each: one block per
+/// thread of rayon's pool, or all m rows in one when the step is small or there is one thread.
+pub(super) fn block_rows(m: usize, macs_per_row: usize) -> usize {
+    let threads = rayon::current_num_threads();
+    if threads <= 1 || m * macs_per_row < PAR_MACS || m < 2 * MIN_BLOCK_ROWS {
+        m
+    } else {
+        m.div_ceil(threads).max(MIN_BLOCK_ROWS)
+    }
+}
+
+/// Runs `f(block, rows)` on blocks of at most `per` of the m rows of `b`, the blocks in
+/// parallel through `rayon::join` (which allocates nothing inside the pool).
+pub(super) fn par_rows<B: SplitRows>(b: B, m: usize, per: usize, f: &(impl Fn(B, usize) + Sync)) {
+    if m <= per {
+        return f(b, m);
+    }
+    let first = m.div_ceil(per) / 2 * per;
+    let (lo, hi) = b.split_rows(first);
+    rayon::join(
+        || par_rows(lo, first, per, f),
+        || par_rows(hi, m - first, per, f),
+    );
+}
+
+fn cut<T>(s: &[T], rows: usize, width: usize) -> (&[T], &[T]) {
+    s.split_at(rows * width)
+}
+
+fn cut_mut<T>(s: &mut [T], rows: usize, width: usize) -> (&mut [T], &mut [T]) {
+    s.split_at_mut(rows * width)
 }
 
 #[inline(always)]
@@ -334,7 +382,8 @@ impl ImagNet {
     /// One prior step of m rows: from the stoch indices `idx` (m × groups), actions `acts`
     /// (m × action) and `prev` (m × deter) to `next` (m × deter) and its one-hot sample
     /// `next_idx` (m × groups), drawing m·groups·classes uniforms from `rng` row by row (the
-    /// candle `img_step`'s draws). `s` is sized for at least m rows.
+    /// candle `img_step`'s draws). `s` is sized for at least m rows. Large steps run in row
+    /// blocks over rayon's pool.
     #[allow(clippy::too_many_arguments)]
     pub fn prior_step(
         &self,
@@ -348,22 +397,108 @@ impl ImagNet {
         next_idx: &mut [u32],
     ) {
         let t = &self.trans;
-        let stoch = t.groups * t.classes;
-        let (x, parts, normed) = (
-            &mut s.x[..m * t.hidden],
-            &mut s.parts[..m * 3 * t.deter],
-            &mut s.normed[..m * 3 * t.deter],
-        );
-        t.step(Some(idx), acts, prev, m, x, parts, normed, next);
-        let y = &mut s.y[..m * self.img_out.n];
-        self.img_out.affine(next, m, y);
-        elu_inplace(y);
-        let (logits, u) = (&mut s.logits[..m * stoch], &mut s.u[..m * stoch]);
-        self.img_dist.affine(y, m, logits);
+        let (g, stoch, d) = (t.groups, t.groups * t.classes, t.deter);
+        let u = &mut s.u[..m * stoch];
         for v in u.iter_mut() {
             *v = rng.uniform();
         }
-        sample_idx(logits, u, t.classes, next_idx);
+        let rows = PriorRows {
+            net: self,
+            idx: &idx[..m * g],
+            acts: &acts[..m * t.action],
+            prev: &prev[..m * d],
+            u: &s.u[..m * stoch],
+            x: &mut s.x[..m * t.hidden],
+            parts: &mut s.parts[..m * 3 * d],
+            normed: &mut s.normed[..m * 3 * d],
+            y: &mut s.y[..m * self.img_out.n],
+            logits: &mut s.logits[..m * stoch],
+            next: &mut next[..m * d],
+            next_idx: &mut next_idx[..m * g],
+        };
+        let macs =
+            t.gru.k * t.gru.n + self.img_out.k * self.img_out.n + self.img_dist.k * self.img_dist.n;
+        par_rows(rows, m, block_rows(m, macs), &|b: PriorRows, m| {
+            t.step(
+                Some(b.idx),
+                b.acts,
+                b.prev,
+                m,
+                b.x,
+                b.parts,
+                b.normed,
+                b.next,
+            );
+            self.img_out.affine(b.next, m, b.y);
+            elu_inplace(b.y);
+            self.img_dist.affine(b.y, m, b.logits);
+            sample_idx(b.logits, b.u, t.classes, b.next_idx);
+        });
+    }
+}
+
+/// The buffers of a prior step's rows ([`ImagNet::prior_step`]).
+struct PriorRows<'a> {
+    net: &'a ImagNet,
+    idx: &'a [u32],
+    acts: &'a [f32],
+    prev: &'a [f32],
+    u: &'a [f32],
+    x: &'a mut [f32],
+    parts: &'a mut [f32],
+    normed: &'a mut [f32],
+    y: &'a mut [f32],
+    logits: &'a mut [f32],
+    next: &'a mut [f32],
+    next_idx: &'a mut [u32],
+}
+
+impl SplitRows for PriorRows<'_> {
+    fn split_rows(self, r: usize) -> (Self, Self) {
+        let t = &self.net.trans;
+        let (g, d, stoch) = (t.groups, t.deter, t.groups * t.classes);
+        let (idx, idx2) = cut(self.idx, r, g);
+        let (acts, acts2) = cut(self.acts, r, t.action);
+        let (prev, prev2) = cut(self.prev, r, d);
+        let (u, u2) = cut(self.u, r, stoch);
+        let (x, x2) = cut_mut(self.x, r, t.hidden);
+        let (parts, parts2) = cut_mut(self.parts, r, 3 * d);
+        let (normed, normed2) = cut_mut(self.normed, r, 3 * d);
+        let (y, y2) = cut_mut(self.y, r, self.net.img_out.n);
+        let (logits, logits2) = cut_mut(self.logits, r, stoch);
+        let (next, next2) = cut_mut(self.next, r, d);
+        let (next_idx, next_idx2) = cut_mut(self.next_idx, r, g);
+        let net = self.net;
+        (
+            PriorRows {
+                net,
+                idx,
+                acts,
+                prev,
+                u,
+                x,
+                parts,
+                normed,
+                y,
+                logits,
+                next,
+                next_idx,
+            },
+            PriorRows {
+                net,
+                idx: idx2,
+                acts: acts2,
+                prev: prev2,
+                u: u2,
+                x: x2,
+                parts: parts2,
+                normed: normed2,
+                y: y2,
+                logits: logits2,
+                next: next2,
+                next_idx: next_idx2,
+            },
+        )
     }
 }
 
@@ -449,7 +584,7 @@ impl MlpNet {
     }
 
     /// out (m) for features [one-hot(idx), deter] through an output layer of width 1; h1, h2
-    /// scratch (m × units).
+    /// scratch (m × units). Large calls run in row blocks over rayon's pool.
     #[allow(clippy::too_many_arguments)]
     pub(super) fn run(
         &self,
@@ -461,13 +596,64 @@ impl MlpNet {
         h2: &mut [f32],
         out: &mut [f32],
     ) {
-        let a = self.hidden_onehot(idx, deter, m, net.groups, net.classes, h1, h2);
-        // Output width 1: a dot product per row.
-        let o = self.out.as_ref().expect("a head with an output layer");
-        for (i, r) in out.iter_mut().enumerate().take(m) {
-            let row = &a[i * o.k..(i + 1) * o.k];
-            *r = o.b[0] + super::math::dot(row, &o.w[..o.k]);
-        }
+        let (g, d, u) = (net.groups, net.deter, self.units());
+        let rows = HeadRows {
+            widths: (g, d, u),
+            idx: &idx[..m * g],
+            deter: &deter[..m * d],
+            h1: &mut h1[..m * u],
+            h2: &mut h2[..m * u],
+            out: &mut out[..m],
+        };
+        let macs: usize = self.layers.iter().map(|l| l.k * l.n).sum();
+        par_rows(rows, m, block_rows(m, macs), &|b: HeadRows, m| {
+            let a = self.hidden_onehot(b.idx, b.deter, m, g, net.classes, b.h1, b.h2);
+            // Output width 1: a dot product per row.
+            let o = self.out.as_ref().expect("a head with an output layer");
+            for (r, row) in b.out.iter_mut().zip(a.chunks_exact(o.k)) {
+                *r = o.b[0] + super::math::dot(row, &o.w[..o.k]);
+            }
+        });
+    }
+}
+
+/// The buffers of a head's rows ([`MlpNet::run`]); widths (groups, deter, units).
+struct HeadRows<'a> {
+    widths: (usize, usize, usize),
+    idx: &'a [u32],
+    deter: &'a [f32],
+    h1: &'a mut [f32],
+    h2: &'a mut [f32],
+    out: &'a mut [f32],
+}
+
+impl SplitRows for HeadRows<'_> {
+    fn split_rows(self, r: usize) -> (Self, Self) {
+        let (g, d, u) = self.widths;
+        let (idx, idx2) = cut(self.idx, r, g);
+        let (deter, deter2) = cut(self.deter, r, d);
+        let (h1, h12) = cut_mut(self.h1, r, u);
+        let (h2, h22) = cut_mut(self.h2, r, u);
+        let (out, out2) = cut_mut(self.out, r, 1);
+        let widths = self.widths;
+        (
+            HeadRows {
+                widths,
+                idx,
+                deter,
+                h1,
+                h2,
+                out,
+            },
+            HeadRows {
+                widths,
+                idx: idx2,
+                deter: deter2,
+                h1: h12,
+                h2: h22,
+                out: out2,
+            },
+        )
     }
 }
 
@@ -676,6 +862,27 @@ mod tests {
     use crate::params::{ParamStore, Vb};
     use candle_core::{Device, D};
 
+    /// A prior step and a reward head (`layers` hidden layers of `units`) with random weights,
+    /// for sizes (groups, classes, deter, hidden, action).
+    fn random_nets(
+        seed: u64,
+        (g, cl, d, hid, a): (usize, usize, usize, usize, usize),
+        units: usize,
+        layers: usize,
+    ) -> Result<(ImagNet, Mlp)> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(seed);
+        let mut store = ParamStore::new();
+        let mut vb = Vb::trainable(&mut store, &mut rng, &dev);
+        let img_in = Linear::new(&mut vb.pp("i"), g * cl + a, hid, true)?;
+        let cell = LnGru::new(&mut vb.pp("c"), hid, d, 1e-3)?;
+        let img_out = Linear::new(&mut vb.pp("o"), d, hid, true)?;
+        let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
+        let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, units, layers, Some(1))?;
+        let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
+        Ok((net, reward))
+    }
+
     /// The host rollout equals the candle layers' img_step and heads on the same noise.
     #[test]
     fn kernels_planner_step_and_heads_match_the_candle_layers() -> Result<()> {
@@ -753,20 +960,59 @@ mod tests {
     }
 
     #[test]
+    fn kernels_planner_gives_the_same_plan_on_any_number_of_threads() -> Result<()> {
+        // Large enough that the prior steps and heads are cut into row blocks (above PAR_MACS),
+        // on 3 threads so that the blocks are uneven; the plan must be bitwise the 1-thread one.
+        let (g, cl, d) = (8, 16, 64);
+        let (net, reward) = random_nets(72, (g, cl, d, 64, 3), 64, 3)?;
+        let mut rng = Rng::new(73);
+        let cfg = PlanConfig {
+            candidates: 200,
+            horizon: 3,
+            iterations: 3,
+            elites: 16,
+            ..Default::default()
+        };
+        let macs = net.trans.gru.k * net.trans.gru.n;
+        let deter0: Vec<f32> = rng.normal_vec(d);
+        let stoch0: Vec<u32> = (0..g as u32).map(|i| i % cl as u32).collect();
+        let plan_on = |threads: usize| -> Result<(Vec<f32>, Planner, usize)> {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a thread pool");
+            let mut p = Planner::new(
+                net.clone(),
+                MlpNet::new(&reward)?,
+                MlpNet::new(&reward)?,
+                cfg.clone(),
+            );
+            let act = pool.install(|| p.plan(&deter0, &stoch0, &mut Rng::new(9)));
+            let rows = pool.install(|| block_rows(cfg.candidates, macs));
+            Ok((act, p, rows))
+        };
+        let (a1, p1, rows1) = plan_on(1)?;
+        let (a3, p3, rows3) = plan_on(3)?;
+        assert_eq!(
+            (rows1, rows3),
+            (200, 67),
+            "one block on 1 thread, three on 3"
+        );
+        assert_eq!(a1, a3, "first action");
+        assert_eq!(
+            p1.deters, p3.deters,
+            "deterministic states of the last iteration"
+        );
+        assert_eq!(p1.idx, p3.idx, "stochastic indices of the last iteration");
+        Ok(())
+    }
+
+    #[test]
     fn kernels_planner_is_deterministic_and_bounded() -> Result<()> {
         // The planner returns a finite action in [-1, 1] of the right size, the same for the
         // same seed. (Equality with the candle planning loop is checked by the w4 bench.)
-        let dev = Device::Cpu;
-        let mut rng = Rng::new(71);
-        let mut store = ParamStore::new();
-        let (g, cl, d, hid, a) = (2, 3, 5, 4, 2);
-        let mut vb = Vb::trainable(&mut store, &mut rng, &dev);
-        let img_in = Linear::new(&mut vb.pp("i"), g * cl + a, hid, true)?;
-        let cell = LnGru::new(&mut vb.pp("c"), hid, d, 1e-3)?;
-        let img_out = Linear::new(&mut vb.pp("o"), d, hid, true)?;
-        let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
-        let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, 8, 2, Some(1))?;
-        let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
+        let (d, a) = (5, 2);
+        let (net, reward) = random_nets(71, (2, 3, d, 4, a), 8, 2)?;
         let cfg = PlanConfig {
             candidates: 40,
             horizon: 3,
