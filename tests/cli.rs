@@ -235,8 +235,8 @@ fn agent_run_serves_a_checkpoint_through_the_step_api_with_each_planner() {
     assert!(!ok && err.contains("org.reverie.planner.nonesuch"), "{err}");
 }
 
-/// `reverie train` of 100 point-mass frames on the tiny preset into `run`, with `extra` flags.
-fn train_100_frames(run: &std::path::Path, extra: &[&str]) -> (bool, String, String) {
+/// `reverie train` of `frames` point-mass frames on the tiny preset into `run`, with `extra` flags.
+fn train_frames(run: &std::path::Path, frames: &str, extra: &[&str]) -> (bool, String, String) {
     let run = run.to_str().unwrap();
     let mut args = vec![
         "train",
@@ -245,7 +245,7 @@ fn train_100_frames(run: &std::path::Path, extra: &[&str]) -> (bool, String, Str
         "--env",
         "pointmass",
         "--frames",
-        "100",
+        frames,
         "--quiet",
         "--run",
         run,
@@ -272,7 +272,7 @@ fn out_of_range_settings_are_refused_before_anything_starts() {
         ),
     ] {
         let run = dir.path().join(set.replace(['.', '='], "_"));
-        let (ok, _, err) = train_100_frames(&run, &["--set", set]);
+        let (ok, _, err) = train_frames(&run, "100", &["--set", set]);
         assert!(!ok && err.contains(says), "{set}: {err}");
         assert!(!run.join("ckpt").exists(), "{set}: the run started");
     }
@@ -285,7 +285,7 @@ fn out_of_range_settings_are_refused_before_anything_starts() {
 fn bf16_runs_train_record_what_computed_them_and_serve() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("fp16");
-    let (ok, _, err) = train_100_frames(&bad, &["--set", "agent.precision=fp16"]);
+    let (ok, _, err) = train_frames(&bad, "100", &["--set", "agent.precision=fp16"]);
     assert!(
         !ok && err.contains("fp16") && err.contains("bf16") && err.contains("precision"),
         "{err}"
@@ -297,18 +297,11 @@ fn bf16_runs_train_record_what_computed_them_and_serve() {
     // 600 frames with 400 of seeding: updates run at bf16 from frame 400 on.
     let run = dir.path().join("run");
     let r = run.to_str().unwrap();
-    let mut args = vec![
-        "train",
-        "--preset",
-        "tiny",
-        "--env",
-        "pointmass",
-        "--run",
-        r,
-    ];
-    args.extend(["--frames", "600", "--set", "agent.precision=bf16"]);
-    args.extend(SMALL);
-    let (ok, _, err) = reverie(&args);
+    let (ok, _, err) = train_frames(
+        &run,
+        "600",
+        &[&["--set", "agent.precision=bf16"], SMALL].concat(),
+    );
     assert!(ok, "{err}");
     let updates = std::fs::read_to_string(run.join("train.csv")).unwrap();
     assert!(
@@ -362,7 +355,7 @@ fn devices_are_refused_before_anything_is_written_and_never_recorded() {
     ];
     for (device, says) in refusals {
         let run = dir.path().join(device.replace(':', "_"));
-        let (ok, _, err) = train_100_frames(&run, &["--device", device]);
+        let (ok, _, err) = train_frames(&run, "100", &["--device", device]);
         assert!(
             !ok && err.contains("--device: device") && err.contains(says),
             "{err}"

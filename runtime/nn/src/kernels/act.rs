@@ -16,7 +16,8 @@ use candle_core::{bail, Result};
 use super::conv::{conv2d_chunk, conv_shape, ConvShape};
 use super::math::{sigmoid, tanh};
 use super::plan::{
-    block_rows, copy_into, elu_inplace, par_rows, sample_idx, Dense, DeterNet, MlpNet, SplitRows,
+    block_rows, copy_into, cut, cut_mut, elu_inplace, par_rows, sample_idx, Dense, DeterNet,
+    MlpNet, SplitRows,
 };
 use crate::dist::TruncNormal;
 use crate::layers::{Conv2d, Linear, LnGru, Mlp};
@@ -183,20 +184,20 @@ struct ActorRows<'a> {
 impl SplitRows for ActorRows<'_> {
     fn split_rows(self, r: usize) -> (Self, Self) {
         let (g, d, u, a) = self.widths;
-        let (idx, idx2) = self.idx.split_at(r * g);
-        let (deter, deter2) = self.deter.split_at(r * d);
+        let (idx, idx2) = cut(self.idx, r, g);
+        let (deter, deter2) = cut(self.deter, r, d);
         let (eps, eps2) = match self.eps {
             Some(e) => {
-                let (x, y) = e.split_at(r * a);
+                let (x, y) = cut(e, r, a);
                 (Some(x), Some(y))
             }
             None => (None, None),
         };
-        let (h1, h12) = self.h1.split_at_mut(r * u);
-        let (h2, h22) = self.h2.split_at_mut(r * u);
-        let (mu, mu2) = self.mu.split_at_mut(r * a);
-        let (sd, sd2) = self.sd.split_at_mut(r * a);
-        let (out, out2) = self.out.split_at_mut(r * a);
+        let (h1, h12) = cut_mut(self.h1, r, u);
+        let (h2, h22) = cut_mut(self.h2, r, u);
+        let (mu, mu2) = cut_mut(self.mu, r, a);
+        let (sd, sd2) = cut_mut(self.sd, r, a);
+        let (out, out2) = cut_mut(self.out, r, a);
         let widths = self.widths;
         (
             ActorRows {

@@ -187,11 +187,13 @@ pub(super) fn par_rows<B: SplitRows>(b: B, m: usize, per: usize, f: &(impl Fn(B,
     );
 }
 
-fn cut<T>(s: &[T], rows: usize, width: usize) -> (&[T], &[T]) {
+/// `s` (rows of `width`) cut after row `rows`.
+pub(super) fn cut<T>(s: &[T], rows: usize, width: usize) -> (&[T], &[T]) {
     s.split_at(rows * width)
 }
 
-fn cut_mut<T>(s: &mut [T], rows: usize, width: usize) -> (&mut [T], &mut [T]) {
+/// As [`cut`], mutable.
+pub(super) fn cut_mut<T>(s: &mut [T], rows: usize, width: usize) -> (&mut [T], &mut [T]) {
     s.split_at_mut(rows * width)
 }
 
