@@ -52,6 +52,7 @@ fn median(v: &mut [f64]) -> f64 {
 fn main() {
     // As `reverie train` does: every update's buffers are reused instead of mmap'd afresh.
     reverie_nn::kernels::tune_allocator();
+    reverie_nn::kernels::single_candle_pool();
     let args: Vec<String> = std::env::args().collect();
     let which = args
         .iter()

@@ -759,6 +759,8 @@ fn main() -> Result<()> {
     let a = Args(kv);
     let mode = a.s("mode", "fast");
     kernels::set_enabled(mode == "fast");
+    // As `reverie train`: candle's pool gets no workers beside the kernels' (unless set).
+    kernels::single_candle_pool();
     // The allocator setting belongs to reverie's runtime defaults: on with the kernels unless
     // `--malloc 0`; off for the candle reference unless `--malloc 1`.
     let malloc = a.get("malloc", usize::from(mode == "fast")) == 1;

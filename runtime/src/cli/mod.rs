@@ -55,6 +55,7 @@ impl Cli {
 
 /// Parses the arguments and runs the command; errors print as `error: ...` with exit code 1.
 pub fn main() -> ExitCode {
+    reverie_nn::kernels::single_candle_pool();
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Plugins(c) => plugins::run(&cli, c),

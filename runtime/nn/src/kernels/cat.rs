@@ -8,9 +8,10 @@
 //!   only for inputs that track a graph (the balanced KL detaches one side of each term).
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 use super::math::{self, dispatch, exp_nonpos, ln_pos, log_softmax_row};
-use super::{cpu_slice, from_vec, with_f32};
+use super::{cpu_slice, from_vec, row_chunk, with_f32};
 
 #[inline(always)]
 fn onehot_body(l: &[f32], u: &[f32], c: usize, out: &mut [f32]) {
@@ -75,9 +76,15 @@ impl CustomOp2 for OneHotStOp {
             bail!("reverie onehot: logits {:?}, u {:?}", ll.dims(), lu.dims());
         }
         let c = *ll.dims().last().unwrap();
-        let l = cpu_slice(sl, ll)?;
+        let (l, u) = (cpu_slice(sl, ll)?, cpu_slice(su, lu)?);
         let mut out = vec![0.0f32; l.len()];
-        onehot_k(l, cpu_slice(su, lu)?, c, &mut out);
+        match row_chunk(l.len(), c) {
+            None => onehot_k(l, u, c, &mut out),
+            Some(rows) => out
+                .par_chunks_mut(rows * c)
+                .zip(l.par_chunks(rows * c).zip(u.par_chunks(rows * c)))
+                .for_each(|(oc, (lc, uc))| onehot_k(lc, uc, c, oc)),
+        }
         Ok((CpuStorage::F32(out), ll.shape().clone()))
     }
     fn bwd(
@@ -94,7 +101,13 @@ impl CustomOp2 for OneHotStOp {
         let gl = with_f32(l, |ls| {
             with_f32(g, |gs| {
                 let mut gl = vec![0.0f32; ls.len()];
-                st_bwd(ls, gs, c, &mut gl);
+                match row_chunk(ls.len(), c) {
+                    None => st_bwd(ls, gs, c, &mut gl),
+                    Some(rows) => gl
+                        .par_chunks_mut(rows * c)
+                        .zip(ls.par_chunks(rows * c).zip(gs.par_chunks(rows * c)))
+                        .for_each(|(oc, (lc, gc))| st_bwd(lc, gc, c, oc)),
+                }
                 gl
             })
         })??;
@@ -299,7 +312,14 @@ mod tests {
     fn kernels_onehot_st_matches_candle_forward_and_backward() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(50);
-        for shape in [vec![1, 1], vec![3, 5], vec![4, 32, 32], vec![2, 7, 3, 9]] {
+        let big = vec![90, 32, 32]; // in parallel row blocks
+        for shape in [
+            vec![1, 1],
+            vec![3, 5],
+            vec![4, 32, 32],
+            vec![2, 7, 3, 9],
+            big,
+        ] {
             let l = Var::from_tensor(&(rng.normal_tensor(shape.as_slice(), &dev)? * 2.0)?)?;
             let u = rng.uniform_tensor(shape.as_slice(), 0.0, 1.0, &dev)?;
             let fast = onehot_st(&l, &u)?;

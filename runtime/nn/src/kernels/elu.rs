@@ -10,11 +10,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::math::exp_nonpos;
-use super::{cpu_slice, from_vec, with_f32};
-
-/// Elementwise work below this many elements stays on the calling thread.
-const PAR_MIN: usize = 1 << 16;
-const PAR_CHUNK: usize = 1 << 14;
+use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32};
 
 #[inline(always)]
 pub(crate) fn elu1(v: f32) -> f32 {
@@ -109,12 +105,12 @@ fn bwd_dispatch(g: &[f32], y: &[f32], gx: &mut [f32]) {
 /// y = ELU(x + b) with `b` broadcast over rows of length b.len() (empty `b`: no bias).
 pub fn elu_forward(x: &[f32], b: &[f32], y: &mut [f32]) {
     assert_eq!(x.len(), y.len());
-    if x.len() < PAR_MIN {
-        return fwd_dispatch(x, b, y);
-    }
     // Chunks hold whole rows so the bias lines up.
     let row = b.len().max(1);
-    let chunk = PAR_CHUNK.div_ceil(row) * row;
+    let Some(rows) = row_chunk(x.len(), row) else {
+        return fwd_dispatch(x, b, y);
+    };
+    let chunk = rows * row;
     y.par_chunks_mut(chunk)
         .zip(x.par_chunks(chunk))
         .for_each(|(yc, xc)| fwd_dispatch(xc, b, yc));
@@ -124,11 +120,11 @@ pub fn elu_forward(x: &[f32], b: &[f32], y: &mut [f32]) {
 pub fn elu_backward(g: &[f32], y: &[f32], gx: &mut [f32]) {
     assert_eq!(g.len(), y.len());
     assert_eq!(g.len(), gx.len());
-    if g.len() < PAR_MIN {
+    let Some(chunk) = row_chunk(g.len(), 1) else {
         return bwd_dispatch(g, y, gx);
-    }
-    gx.par_chunks_mut(PAR_CHUNK)
-        .zip(g.par_chunks(PAR_CHUNK).zip(y.par_chunks(PAR_CHUNK)))
+    };
+    gx.par_chunks_mut(chunk)
+        .zip(g.par_chunks(chunk).zip(y.par_chunks(chunk)))
         .for_each(|(o, (gc, yc))| bwd_dispatch(gc, yc, o));
 }
 
@@ -195,16 +191,7 @@ impl CustomOp2 for BiasEluOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let gx = elu_grad(y, g)?;
         let gb = if b.track_op() {
-            let n = b.elem_count();
-            let gb = with_f32(&gx, |v| {
-                let mut s = vec![0.0f32; n];
-                for r in v.chunks_exact(n) {
-                    for (a, &c) in s.iter_mut().zip(r) {
-                        *a += c;
-                    }
-                }
-                s
-            })?;
+            let gb = with_f32(&gx, |v| col_sums(v, b.elem_count()))?;
             Some(from_vec(gb, b.dims(), b)?)
         } else {
             None

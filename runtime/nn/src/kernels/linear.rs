@@ -14,10 +14,11 @@
 use std::sync::{Arc, Mutex};
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 use super::gemm::{sgemm_par, Mat};
 use super::math::dispatch;
-use super::{cpu_slice, from_vec, with_f32};
+use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32};
 use crate::precision::{round_bf16, Precision};
 
 fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
@@ -33,27 +34,31 @@ fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
 /// they replaced (the planner splits the one-hot and dense column blocks instead).
 const SPARSE_FRACTION: usize = 16;
 
-/// The nonzeros of x row by row as (row start offsets, column indices), or None when x is
-/// dense. The RSSM's input [stoch, action] is 32 ones in 1030 columns: a Linear over it is a
-/// sum of 32 weight rows (plus 6 for the action), not a 1030-wide product.
-fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
+/// Whether x (m × k) takes the sparse path. The RSSM's input [stoch, action] is 32 ones in
+/// 1030 columns: a Linear over it is a sum of 32 weight rows (plus 6 for the action), not a
+/// 1030-wide product.
+fn is_sparse(x: &[f32], m: usize, k: usize) -> bool {
     if k < 64 || !super::sparse_enabled() {
-        return None;
+        return false;
     }
     let budget = m * k / SPARSE_FRACTION;
-    // Count first, in a loop that vectorises: most inputs are dense and are turned down after a
-    // few rows without building any index.
+    // A loop that vectorises: most inputs are dense and are turned down after a few rows.
     let mut nonzeros = 0;
     for row in x.chunks_exact(k) {
         let mut c = 0;
         count_nonzero(row, &mut c);
         nonzeros += c;
         if nonzeros > budget {
-            return None;
+            return false;
         }
     }
-    let mut starts = Vec::with_capacity(m + 1);
-    let mut cols = Vec::with_capacity(budget);
+    true
+}
+
+/// The nonzeros of x (rows of k) row by row, as (row start offsets, column indices).
+fn nonzeros(x: &[f32], k: usize) -> (Vec<usize>, Vec<u32>) {
+    let mut starts = Vec::with_capacity(x.len() / k + 1);
+    let mut cols = Vec::new();
     for row in x.chunks_exact(k) {
         starts.push(cols.len());
         for (j, &v) in row.iter().enumerate() {
@@ -63,7 +68,7 @@ fn sparsity(x: &[f32], m: usize, k: usize) -> Option<(Vec<usize>, Vec<u32>)> {
         }
     }
     starts.push(cols.len());
-    Some((starts, cols))
+    (starts, cols)
 }
 
 #[inline(always)]
@@ -122,12 +127,23 @@ fn add_matmul(
     k: usize,
     n: usize,
 ) {
-    if let Some((starts, cols)) = sparsity(x, m, k) {
-        for (i, yr) in y.chunks_exact_mut(n).enumerate() {
-            for &j in &cols[starts[i]..starts[i + 1]] {
-                let j = j as usize;
-                axpy(prec, yr, x[i * k + j], &w[j * n..(j + 1) * n]);
+    if is_sparse(x, m, k) {
+        // Each row of y gains the weight rows of its row of x's nonzeros; row blocks in parallel.
+        let sum_rows = |y: &mut [f32], x: &[f32]| {
+            for (yr, xr) in y.chunks_exact_mut(n).zip(x.chunks_exact(k)) {
+                for (j, &v) in xr.iter().enumerate() {
+                    if v != 0.0 {
+                        axpy(prec, yr, v, &w[j * n..(j + 1) * n]);
+                    }
+                }
             }
+        };
+        match row_chunk(m * n, n) {
+            None => sum_rows(y, x),
+            Some(rows) => y
+                .par_chunks_mut(rows * n)
+                .zip(x.par_chunks(rows * k))
+                .for_each(|(yc, xc)| sum_rows(yc, xc)),
         }
         return;
     }
@@ -165,7 +181,8 @@ fn grad_w(prec: Precision, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor
     let v = with_f32(x, |xs| {
         with_f32(gy, |gs| {
             let mut dw = vec![0.0f32; k * n];
-            if let Some((starts, cols)) = sparsity(xs, m, k) {
+            if is_sparse(xs, m, k) {
+                let (starts, cols) = nonzeros(xs, k);
                 // dw[j] += x[i, j]·gy[i] over the nonzeros only.
                 for (i, gr) in gs.chunks_exact(n).enumerate() {
                     for &j in &cols[starts[i]..starts[i + 1]] {
@@ -194,16 +211,7 @@ fn grad_w(prec: Precision, x: &Tensor, w: &Tensor, gy: &Tensor) -> Result<Tensor
 
 /// db = column sums of gy (gy contiguous, (m, n)).
 fn grad_b(b: &Tensor, gy: &Tensor) -> Result<Tensor> {
-    let n = b.elem_count();
-    let v = with_f32(gy, |gs| {
-        let mut s = vec![0.0f32; n];
-        for r in gs.chunks_exact(n) {
-            for (a, &c) in s.iter_mut().zip(r) {
-                *a += c;
-            }
-        }
-        s
-    })?;
+    let v = with_f32(gy, |gs| col_sums(gs, b.elem_count()))?;
     from_vec(v, b.dims(), b)
 }
 
@@ -478,7 +486,8 @@ mod tests {
             (300, 65, 129, false),
             (16, 1030, 200, true),
             (5, 70, 9, true),
-            (40, 1224, 400, true), // 3% nonzero (the mask below), so sparse
+            (40, 1224, 400, true),  // 3% nonzero (the mask below), so sparse
+            (170, 1030, 401, true), // in parallel row blocks
         ] {
             let mut x = rng.normal_tensor((m, k), &dev)?;
             if sparse {
@@ -640,10 +649,11 @@ mod tests {
         let mut x = vec![0.0f32; 3 * 100];
         x[5] = 1.0;
         x[100 + 99] = 2.0;
-        let (starts, cols) = sparsity(&x, 3, 100).expect("sparse");
+        assert!(is_sparse(&x, 3, 100));
+        let (starts, cols) = nonzeros(&x, 100);
         assert_eq!(starts, vec![0, 1, 2, 2]);
         assert_eq!(cols, vec![5, 99]);
-        assert!(sparsity(&[1.0f32; 300], 3, 100).is_none());
+        assert!(!is_sparse(&[1.0f32; 300], 3, 100));
     }
 
     #[test]

@@ -43,6 +43,7 @@ pub mod rnn;
 use std::sync::atomic::{AtomicU8, Ordering};
 
 use candle_core::{bail, CpuStorage, DType, Device, Layout, Result, Storage, Tensor};
+use rayon::prelude::*;
 
 pub use cat::{categorical_kl, onehot_sample, onehot_st};
 pub use conv::{conv2d, conv_transpose2d};
@@ -121,6 +122,56 @@ pub fn tune_allocator() -> bool {
     }
 }
 
+/// Gives candle's own thread pool no workers when the kernels are on, unless the caller set
+/// `CANDLE_NUM_THREADS`. Returns whether it did.
+///
+/// With the kernels on, that pool (`CANDLE_NUM_THREADS` − 1 workers, default rayon's count) runs
+/// only candle's elementwise binary ops above 64k elements (the gradient sums of backward,
+/// mostly), and its workers spin ~25k turns after each op before sleeping, on the cores that
+/// rayon's GEMM workers need (BENCHMARKS "Threads": the actor-critic update 9% faster at two
+/// threads without them). candle reads the variable at its first such op, so call this at the
+/// start of `main`, before any other thread exists; a library host sets the variable itself.
+pub fn single_candle_pool() -> bool {
+    if !enabled() || std::env::var_os("CANDLE_NUM_THREADS").is_some() {
+        return false;
+    }
+    std::env::set_var("CANDLE_NUM_THREADS", "1");
+    true
+}
+
+/// Row-wise passes over fewer elements than this run on the calling thread.
+const PAR_MIN: usize = 1 << 16;
+/// About this many elements per parallel task, in whole rows.
+const PAR_CHUNK: usize = 1 << 14;
+
+/// Rows per parallel task for a row-wise pass over `len` elements in rows of `width`, or None
+/// when the pass is too small to be worth splitting. The blocks depend on the shape only, not
+/// on the thread count, so a pass gives the same bits on any number of threads.
+fn row_chunk(len: usize, width: usize) -> Option<usize> {
+    (len >= PAR_MIN && width > 0).then(|| PAR_CHUNK.div_ceil(width))
+}
+
+/// Column sums of `x` (rows of `n`): row blocks in parallel, their partial sums added in block
+/// order.
+fn col_sums(x: &[f32], n: usize) -> Vec<f32> {
+    let sum_rows = |x: &[f32]| {
+        let mut s = vec![0.0f32; n];
+        for r in x.chunks_exact(n) {
+            for (a, &c) in s.iter_mut().zip(r) {
+                *a += c;
+            }
+        }
+        s
+    };
+    match row_chunk(x.len(), n) {
+        None => sum_rows(x),
+        Some(rows) => {
+            let parts: Vec<f32> = x.par_chunks(rows * n).flat_map_iter(sum_rows).collect();
+            sum_rows(&parts)
+        }
+    }
+}
+
 /// Whether a tensor can go through the kernels (f32 on the CPU).
 pub fn applies(t: &Tensor) -> bool {
     enabled() && t.dtype() == DType::F32 && matches!(t.device(), Device::Cpu)
@@ -170,5 +221,61 @@ pub(crate) mod test_util {
             .iter()
             .map(|v| g.get(v.as_tensor()).expect("missing gradient").clone())
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Result, Var};
+
+    use super::test_util::grads_of;
+    use crate::precision::Precision;
+    use crate::rng::Rng;
+
+    /// The row-wise ops split large inputs into blocks that depend on the shape only: forward
+    /// and backward give the same bits on one thread and on three.
+    #[test]
+    fn kernels_row_blocks_give_the_same_bits_on_any_number_of_threads() -> Result<()> {
+        let dev = Device::Cpu;
+        let (m, k, n) = (400, 1030, 192);
+        let mut rng = Rng::new(70);
+        let keep = rng.uniform_tensor((m, k), 0.0, 1.0, &dev)?.lt(0.03f32)?;
+        let x = rng.normal_tensor((m, k), &dev)?;
+        let x = Var::from_tensor(&keep.where_cond(&x, &x.zeros_like()?)?)?;
+        let w = Var::from_tensor(&(rng.normal_tensor((k, 3 * n), &dev)? * 0.1)?)?;
+        let b = Var::from_tensor(&rng.normal_tensor(3 * n, &dev)?)?;
+        let (g, beta) = (
+            Var::from_tensor(&rng.normal_tensor(3 * n, &dev)?)?,
+            Var::from_tensor(&rng.normal_tensor(3 * n, &dev)?)?,
+        );
+        let h = Var::from_tensor(&rng.normal_tensor((m, n), &dev)?)?;
+        let u = rng.uniform_tensor((m, n), 0.0, 1.0, &dev)?;
+        let r = rng.normal_tensor((m, n), &dev)?;
+        let run = || -> Result<Vec<Vec<f32>>> {
+            let parts = super::linear2d(Precision::Fp32, &x, &w, Some(&b))?;
+            let normed = super::layer_norm(&super::bias_elu(&parts, &b)?, &g, &beta, 1e-3)?;
+            let next = super::gru_gates(&normed, &h, -1.0)?;
+            let logits = next.reshape((m, n / 32, 32))?;
+            let sample = super::onehot_st(&logits, &u.reshape((m, n / 32, 32))?)?;
+            let y = (next + sample.reshape((m, n))?)?;
+            let mut out = vec![y.flatten_all()?.to_vec1::<f32>()?];
+            for t in grads_of(&(y * &r)?, &[&x, &w, &b, &g, &beta, &h])? {
+                out.push(t.flatten_all()?.to_vec1::<f32>()?);
+            }
+            Ok(out)
+        };
+        let on = |threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(run)
+        };
+        let (one, three) = (on(1)?, on(3)?);
+        for (i, (a, c)) in one.iter().zip(&three).enumerate() {
+            let same = a.iter().zip(c).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "output {i} differs between 1 and 3 threads");
+        }
+        Ok(())
     }
 }

@@ -8,9 +8,10 @@
 //!   (~16 candle ops with their backward, here one op each way).
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 use super::math::{self, dispatch, sigmoid, tanh};
-use super::{cpu_slice, from_vec, with_f32};
+use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32};
 
 #[inline(always)]
 fn ln_fwd_body(x: &[f32], g: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
@@ -115,9 +116,15 @@ impl CustomOp3 for LayerNormOp {
                 lb.dims()
             );
         }
-        let x = cpu_slice(sx, lx)?;
+        let (x, g, b) = (cpu_slice(sx, lx)?, cpu_slice(sg, lg)?, cpu_slice(sb, lb)?);
         let mut y = vec![0.0f32; x.len()];
-        ln_fwd(x, cpu_slice(sg, lg)?, cpu_slice(sb, lb)?, self.eps, &mut y);
+        match row_chunk(x.len(), n) {
+            None => ln_fwd(x, g, b, self.eps, &mut y),
+            Some(rows) => y
+                .par_chunks_mut(rows * n)
+                .zip(x.par_chunks(rows * n))
+                .for_each(|(yc, xc)| ln_fwd(xc, g, b, self.eps, yc)),
+        }
         Ok((CpuStorage::F32(y), lx.shape().clone()))
     }
     fn bwd(
@@ -133,10 +140,27 @@ impl CustomOp3 for LayerNormOp {
             with_f32(g, |gs| {
                 with_f32(gy, |gys| {
                     let mut gx = vec![0.0f32; xs.len()];
-                    let mut gg = vec![0.0f32; n];
-                    let mut gb = vec![0.0f32; n];
-                    ln_bwd(xs, gs, gys, self.eps, &mut gx, &mut gg, &mut gb);
-                    (gx, gg, gb)
+                    let Some(rows) = row_chunk(xs.len(), n) else {
+                        let (mut gg, mut gb) = (vec![0.0f32; n], vec![0.0f32; n]);
+                        ln_bwd(xs, gs, gys, self.eps, &mut gx, &mut gg, &mut gb);
+                        return (gx, gg, gb);
+                    };
+                    // Row blocks in parallel, each with its own [Σ gy·x̂, Σ gy] (2n), added
+                    // in block order.
+                    let c = rows * n;
+                    let parts: Vec<f32> = gx
+                        .par_chunks_mut(c)
+                        .zip(xs.par_chunks(c).zip(gys.par_chunks(c)))
+                        .flat_map_iter(|(gxc, (xc, gyc))| {
+                            let mut sums = vec![0.0f32; 2 * n];
+                            let (gg, gb) = sums.split_at_mut(n);
+                            ln_bwd(xc, gs, gyc, self.eps, gxc, gg, gb);
+                            sums
+                        })
+                        .collect();
+                    let sums = col_sums(&parts, 2 * n);
+                    let (gg, gb) = sums.split_at(n);
+                    (gx, gg.to_vec(), gb.to_vec())
                 })
             })
         })???;
@@ -254,9 +278,16 @@ impl CustomOp2 for GruGatesOp {
         lh: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (_, n) = gates_dims(lp.dims(), lh.dims())?;
-        let h = cpu_slice(sh, lh)?;
+        let (p, h) = (cpu_slice(sp, lp)?, cpu_slice(sh, lh)?);
+        let ub = self.update_bias;
         let mut out = vec![0.0f32; h.len()];
-        gates_fwd(cpu_slice(sp, lp)?, h, n, self.update_bias, &mut out);
+        match row_chunk(p.len(), 3 * n) {
+            None => gates_fwd(p, h, n, ub, &mut out),
+            Some(rows) => out
+                .par_chunks_mut(rows * n)
+                .zip(p.par_chunks(rows * 3 * n).zip(h.par_chunks(rows * n)))
+                .for_each(|(oc, (pc, hc))| gates_fwd(pc, hc, n, ub, oc)),
+        }
         Ok((CpuStorage::F32(out), lh.shape().clone()))
     }
     fn bwd(
@@ -270,9 +301,22 @@ impl CustomOp2 for GruGatesOp {
         let (gp, gh) = with_f32(p, |ps| {
             with_f32(h, |hs| {
                 with_f32(gy, |gys| {
+                    let ub = self.update_bias;
                     let mut gp = vec![0.0f32; ps.len()];
                     let mut gh = vec![0.0f32; hs.len()];
-                    gates_bwd(ps, hs, n, self.update_bias, gys, &mut gp, &mut gh);
+                    match row_chunk(ps.len(), 3 * n) {
+                        None => gates_bwd(ps, hs, n, ub, gys, &mut gp, &mut gh),
+                        Some(rows) => {
+                            let (c, c3) = (rows * n, rows * 3 * n);
+                            gp.par_chunks_mut(c3)
+                                .zip(gh.par_chunks_mut(c))
+                                .zip(ps.par_chunks(c3).zip(hs.par_chunks(c)))
+                                .zip(gys.par_chunks(c))
+                                .for_each(|(((gpc, ghc), (pc, hc)), gyc)| {
+                                    gates_bwd(pc, hc, n, ub, gyc, gpc, ghc)
+                                })
+                        }
+                    }
                     (gp, gh)
                 })
             })
@@ -323,7 +367,8 @@ mod tests {
     fn kernels_layer_norm_matches_candle_forward_and_backward() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(40);
-        for (rows, n) in [(1, 1), (2, 3), (7, 13), (16, 600), (3, 1001)] {
+        // 150×601 is above the size that runs in parallel row blocks (the last one short).
+        for (rows, n) in [(1, 1), (2, 3), (7, 13), (16, 600), (3, 1001), (150, 601)] {
             let x = Var::from_tensor(&(rng.normal_tensor((rows, n), &dev)? * 3.0)?)?;
             let g = Var::from_tensor(&rng.normal_tensor(n, &dev)?)?;
             let b = Var::from_tensor(&rng.normal_tensor(n, &dev)?)?;
@@ -347,7 +392,7 @@ mod tests {
     fn kernels_gru_gates_match_candle_forward_and_backward() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(41);
-        for (b, n) in [(1, 1), (3, 5), (16, 200), (9, 33)] {
+        for (b, n) in [(1, 1), (3, 5), (16, 200), (9, 33), (130, 201)] {
             let p = Var::from_tensor(&(rng.normal_tensor((b, 3 * n), &dev)? * 2.0)?)?;
             let h = Var::from_tensor(&rng.normal_tensor((b, n), &dev)?)?;
             let fast = gru_gates(&p, &h, -1.0)?;
