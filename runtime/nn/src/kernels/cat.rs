@@ -8,10 +8,9 @@
 //!   only for inputs that track a graph (the balanced KL detaches one side of each term).
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 use super::math::{self, dispatch, exp_nonpos, ln_pos, log_softmax_row};
-use super::{cpu_slice, from_vec, row_chunk, with_f32};
+use super::{cpu_slice, from_vec, with_f32, zip_rows};
 
 #[inline(always)]
 fn onehot_body(l: &[f32], u: &[f32], c: usize, out: &mut [f32]) {
@@ -78,13 +77,7 @@ impl CustomOp2 for OneHotStOp {
         let c = *ll.dims().last().unwrap();
         let (l, u) = (cpu_slice(sl, ll)?, cpu_slice(su, lu)?);
         let mut out = vec![0.0f32; l.len()];
-        match row_chunk(l.len(), c) {
-            None => onehot_k(l, u, c, &mut out),
-            Some(rows) => out
-                .par_chunks_mut(rows * c)
-                .zip(l.par_chunks(rows * c).zip(u.par_chunks(rows * c)))
-                .for_each(|(oc, (lc, uc))| onehot_k(lc, uc, c, oc)),
-        }
+        zip_rows(&mut out, l, u, c, |o, l, u| onehot_k(l, u, c, o));
         Ok((CpuStorage::F32(out), ll.shape().clone()))
     }
     fn bwd(
@@ -101,13 +94,7 @@ impl CustomOp2 for OneHotStOp {
         let gl = with_f32(l, |ls| {
             with_f32(g, |gs| {
                 let mut gl = vec![0.0f32; ls.len()];
-                match row_chunk(ls.len(), c) {
-                    None => st_bwd(ls, gs, c, &mut gl),
-                    Some(rows) => gl
-                        .par_chunks_mut(rows * c)
-                        .zip(ls.par_chunks(rows * c).zip(gs.par_chunks(rows * c)))
-                        .for_each(|(oc, (lc, gc))| st_bwd(lc, gc, c, oc)),
-                }
+                zip_rows(&mut gl, ls, gs, c, |o, l, g| st_bwd(l, g, c, o));
                 gl
             })
         })??;

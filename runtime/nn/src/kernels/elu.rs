@@ -10,7 +10,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::math::exp_nonpos;
-use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32};
+use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32, zip_rows};
 
 #[inline(always)]
 pub(crate) fn elu1(v: f32) -> f32 {
@@ -120,12 +120,7 @@ pub fn elu_forward(x: &[f32], b: &[f32], y: &mut [f32]) {
 pub fn elu_backward(g: &[f32], y: &[f32], gx: &mut [f32]) {
     assert_eq!(g.len(), y.len());
     assert_eq!(g.len(), gx.len());
-    let Some(chunk) = row_chunk(g.len(), 1) else {
-        return bwd_dispatch(g, y, gx);
-    };
-    gx.par_chunks_mut(chunk)
-        .zip(g.par_chunks(chunk).zip(y.par_chunks(chunk)))
-        .for_each(|(o, (gc, yc))| bwd_dispatch(gc, yc, o));
+    zip_rows(gx, g, y, 1, |o, g, y| bwd_dispatch(g, y, o));
 }
 
 fn elu_grad(y: &Tensor, g: &Tensor) -> Result<Tensor> {

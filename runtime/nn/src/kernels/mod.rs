@@ -151,6 +151,26 @@ fn row_chunk(len: usize, width: usize) -> Option<usize> {
     (len >= PAR_MIN && width > 0).then(|| PAR_CHUNK.div_ceil(width))
 }
 
+/// `f(out, a, b)` over the same rows of three buffers of row width `width`: in row blocks in
+/// parallel (see [`row_chunk`]) when large, else at once.
+fn zip_rows(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    width: usize,
+    f: impl Fn(&mut [f32], &[f32], &[f32]) + Sync,
+) {
+    match row_chunk(out.len(), width) {
+        None => f(out, a, b),
+        Some(rows) => {
+            let c = rows * width;
+            out.par_chunks_mut(c)
+                .zip(a.par_chunks(c).zip(b.par_chunks(c)))
+                .for_each(|(o, (a, b))| f(o, a, b))
+        }
+    }
+}
+
 /// Column sums of `x` (rows of `n`): row blocks in parallel, their partial sums added in block
 /// order.
 fn col_sums(x: &[f32], n: usize) -> Vec<f32> {
