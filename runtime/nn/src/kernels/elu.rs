@@ -10,7 +10,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::math::exp_nonpos;
-use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32, zip_rows};
+use super::{col_sums, cpu_slice, from_vec, par_row_chunk, with_f32, zip_rows};
 
 #[inline(always)]
 pub(crate) fn elu1(v: f32) -> f32 {
@@ -107,7 +107,7 @@ pub fn elu_forward(x: &[f32], b: &[f32], y: &mut [f32]) {
     assert_eq!(x.len(), y.len());
     // Chunks hold whole rows so the bias lines up.
     let row = b.len().max(1);
-    let Some(rows) = row_chunk(x.len(), row) else {
+    let Some(rows) = par_row_chunk(x.len(), row) else {
         return fwd_dispatch(x, b, y);
     };
     let chunk = rows * row;

@@ -18,7 +18,7 @@ use rayon::prelude::*;
 
 use super::gemm::{sgemm_par, Mat};
 use super::math::dispatch;
-use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32};
+use super::{col_sums, cpu_slice, from_vec, par_row_chunk, with_f32};
 use crate::precision::{round_bf16, Precision};
 
 fn dims(x: &[usize], w: &[usize]) -> Result<(usize, usize, usize)> {
@@ -138,7 +138,7 @@ fn add_matmul(
                 }
             }
         };
-        match row_chunk(m * n, n) {
+        match par_row_chunk(m * n, n) {
             None => sum_rows(y, x),
             Some(rows) => y
                 .par_chunks_mut(rows * n)

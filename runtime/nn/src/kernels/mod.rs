@@ -144,15 +144,27 @@ const PAR_MIN: usize = 1 << 16;
 /// About this many elements per parallel task, in whole rows.
 const PAR_CHUNK: usize = 1 << 14;
 
-/// Rows per parallel task for a row-wise pass over `len` elements in rows of `width`, or None
-/// when the pass is too small to be worth splitting. The blocks depend on the shape only, not
-/// on the thread count, so a pass gives the same bits on any number of threads.
+/// Rows per block of a row-wise pass over `len` elements in rows of `width`, or None when the
+/// pass is too small to be worth splitting. The blocks depend on the shape only, not on the
+/// thread count, so a sum over them gives the same bits on any number of threads.
 fn row_chunk(len: usize, width: usize) -> Option<usize> {
     (len >= PAR_MIN && width > 0).then(|| PAR_CHUNK.div_ceil(width))
 }
 
+/// Whether row blocks go to rayon's pool: not when it has one thread, where the calling thread
+/// (outside the pool) would hand every pass to that one worker and wait.
+fn par_blocks() -> bool {
+    rayon::current_num_threads() > 1
+}
+
+/// [`row_chunk`] for a pass whose rows are independent (its bits do not depend on the blocks):
+/// None also when the blocks would not run in parallel, so the pass runs in one piece.
+fn par_row_chunk(len: usize, width: usize) -> Option<usize> {
+    row_chunk(len, width).filter(|_| par_blocks())
+}
+
 /// `f(out, a, b)` over the same rows of three buffers of row width `width`: in row blocks in
-/// parallel (see [`row_chunk`]) when large, else at once.
+/// parallel (see [`par_row_chunk`]) when large, else at once.
 fn zip_rows(
     out: &mut [f32],
     a: &[f32],
@@ -160,7 +172,7 @@ fn zip_rows(
     width: usize,
     f: impl Fn(&mut [f32], &[f32], &[f32]) + Sync,
 ) {
-    match row_chunk(out.len(), width) {
+    match par_row_chunk(out.len(), width) {
         None => f(out, a, b),
         Some(rows) => {
             let c = rows * width;
@@ -186,7 +198,11 @@ fn col_sums(x: &[f32], n: usize) -> Vec<f32> {
     match row_chunk(x.len(), n) {
         None => sum_rows(x),
         Some(rows) => {
-            let parts: Vec<f32> = x.par_chunks(rows * n).flat_map_iter(sum_rows).collect();
+            let parts: Vec<f32> = if par_blocks() {
+                x.par_chunks(rows * n).flat_map_iter(sum_rows).collect()
+            } else {
+                x.chunks(rows * n).flat_map(sum_rows).collect()
+            };
             sum_rows(&parts)
         }
     }

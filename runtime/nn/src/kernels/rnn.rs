@@ -11,7 +11,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape,
 use rayon::prelude::*;
 
 use super::math::{self, dispatch, sigmoid, tanh};
-use super::{col_sums, cpu_slice, from_vec, row_chunk, with_f32};
+use super::{col_sums, cpu_slice, from_vec, par_blocks, par_row_chunk, row_chunk, with_f32};
 
 #[inline(always)]
 fn ln_fwd_body(x: &[f32], g: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
@@ -118,7 +118,7 @@ impl CustomOp3 for LayerNormOp {
         }
         let (x, g, b) = (cpu_slice(sx, lx)?, cpu_slice(sg, lg)?, cpu_slice(sb, lb)?);
         let mut y = vec![0.0f32; x.len()];
-        match row_chunk(x.len(), n) {
+        match par_row_chunk(x.len(), n) {
             None => ln_fwd(x, g, b, self.eps, &mut y),
             Some(rows) => y
                 .par_chunks_mut(rows * n)
@@ -148,16 +148,23 @@ impl CustomOp3 for LayerNormOp {
                     // Row blocks in parallel, each with its own [Σ gy·x̂, Σ gy] (2n), added
                     // in block order.
                     let c = rows * n;
-                    let parts: Vec<f32> = gx
-                        .par_chunks_mut(c)
-                        .zip(xs.par_chunks(c).zip(gys.par_chunks(c)))
-                        .flat_map_iter(|(gxc, (xc, gyc))| {
-                            let mut sums = vec![0.0f32; 2 * n];
-                            let (gg, gb) = sums.split_at_mut(n);
-                            ln_bwd(xc, gs, gyc, self.eps, gxc, gg, gb);
-                            sums
-                        })
-                        .collect();
+                    let block = |(gxc, (xc, gyc)): (&mut [f32], (&[f32], &[f32]))| {
+                        let mut sums = vec![0.0f32; 2 * n];
+                        let (gg, gb) = sums.split_at_mut(n);
+                        ln_bwd(xc, gs, gyc, self.eps, gxc, gg, gb);
+                        sums
+                    };
+                    let parts: Vec<f32> = if par_blocks() {
+                        gx.par_chunks_mut(c)
+                            .zip(xs.par_chunks(c).zip(gys.par_chunks(c)))
+                            .flat_map_iter(block)
+                            .collect()
+                    } else {
+                        gx.chunks_mut(c)
+                            .zip(xs.chunks(c).zip(gys.chunks(c)))
+                            .flat_map(block)
+                            .collect()
+                    };
                     let sums = col_sums(&parts, 2 * n);
                     let (gg, gb) = sums.split_at(n);
                     (gx, gg.to_vec(), gb.to_vec())
@@ -281,7 +288,7 @@ impl CustomOp2 for GruGatesOp {
         let (p, h) = (cpu_slice(sp, lp)?, cpu_slice(sh, lh)?);
         let ub = self.update_bias;
         let mut out = vec![0.0f32; h.len()];
-        match row_chunk(p.len(), 3 * n) {
+        match par_row_chunk(p.len(), 3 * n) {
             None => gates_fwd(p, h, n, ub, &mut out),
             Some(rows) => out
                 .par_chunks_mut(rows * n)
@@ -304,7 +311,7 @@ impl CustomOp2 for GruGatesOp {
                     let ub = self.update_bias;
                     let mut gp = vec![0.0f32; ps.len()];
                     let mut gh = vec![0.0f32; hs.len()];
-                    match row_chunk(ps.len(), 3 * n) {
+                    match par_row_chunk(ps.len(), 3 * n) {
                         None => gates_bwd(ps, hs, n, ub, gys, &mut gp, &mut gh),
                         Some(rows) => {
                             let (c, c3) = (rows * n, rows * 3 * n);
