@@ -58,7 +58,8 @@ fn is_sparse(x: &[f32], m: usize, k: usize) -> bool {
 /// The nonzeros of x (rows of k) row by row, as (row start offsets, column indices).
 fn nonzeros(x: &[f32], k: usize) -> (Vec<usize>, Vec<u32>) {
     let mut starts = Vec::with_capacity(x.len() / k + 1);
-    let mut cols = Vec::new();
+    // A sparse x has at most this many (`is_sparse`).
+    let mut cols = Vec::with_capacity(x.len() / SPARSE_FRACTION);
     for row in x.chunks_exact(k) {
         starts.push(cols.len());
         for (j, &v) in row.iter().enumerate() {
