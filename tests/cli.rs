@@ -402,3 +402,52 @@ fn devices_are_refused_before_anything_is_written_and_never_recorded() {
     ]);
     assert!(ok && out.contains("(5 steps)"), "{out}{err}");
 }
+
+/// A DMC run from pixels through `reverie train`. The trainer runs on a worker of rayon's pool,
+/// and a pixel env must be stepped on the thread that made its GL context, so the whole trainer
+/// (env included) is built there: one made on the main thread fails at its first step. The run
+/// seeds, updates from rendered frames, evaluates and checkpoints.
+#[test]
+fn dmc_pixel_runs_train_evaluate_and_checkpoint_through_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args = vec![
+        "train",
+        "--preset",
+        "cpu",
+        "--env",
+        "dmc:walker_stand",
+        "--frames",
+        "2000",
+        "--quiet",
+        "--run",
+        run.to_str().unwrap(),
+    ];
+    // Two 1000-frame episodes at action repeat 8 (125 rendered steps each): a seed episode, then
+    // 10 updates on batches of its frames while the second one is collected.
+    for set in [
+        r#"env.config="image_size = 64\nstate = false\naction_repeat = 8""#,
+        "train.num_seed_frames=1000",
+        "train.train_every_frames=100",
+        "train.log_every_updates=5",
+        "train.batch_size=4",
+        "train.batch_length=16",
+        "replay.minlen=16",
+        "agent.behavior.imag_horizon=5",
+        "train.num_eval_episodes=1",
+    ] {
+        args.extend(["--set", set]);
+    }
+    let (ok, _, err) = reverie(&args);
+    assert!(ok, "{err}");
+    let updates = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(
+        updates.lines().count() > 1,
+        "no update was logged: {updates}"
+    );
+    let evals = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let first = evals.lines().nth(1).expect("no evaluation was logged");
+    let ret: f64 = first.rsplit(',').next().unwrap().parse().unwrap();
+    assert!(ret.is_finite() && ret > 0.0, "{evals}");
+    assert!(run.join("ckpt").join("LATEST").exists());
+}

@@ -17,7 +17,9 @@
 //!     cargo bench -p reverie --bench update -- wm --batch 16 --seq 50 --precision bf16
 //!
 //! Prints one JSON line per measurement (fw, bench, variant, threads, median_ms, min_ms, reps,
-//! all_ms, peak_rss_mb; wm and ac also device). Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the caller.
+//! all_ms, peak_rss_mb; wm and ac also device). Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the caller;
+//! wm and ac run each update on a worker of rayon's pool, as `reverie train` does (`--in-pool 0`: on
+//! the main thread).
 
 use std::time::Instant;
 
@@ -111,8 +113,7 @@ fn main() {
         .flat_states()
         .unwrap();
     let mut times = Vec::new();
-    for i in 0..warm + reps {
-        let t0 = Instant::now();
+    let mut update = || {
         let mut m = UpdateMetrics::default();
         if which == "wm" {
             agent.update_model(&batch, &mut rng, &mut m).unwrap();
@@ -122,8 +123,19 @@ fn main() {
                 .unwrap();
         }
         dev.synchronize().unwrap();
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
         assert!(m.missing_grads.is_empty());
+    };
+    // As `reverie train`, each update runs on a worker of rayon's pool (`rayon::scope` from
+    // outside it); `--in-pool 0` runs it on the main thread.
+    let in_pool = arg(&args, "--in-pool", 1) == 1;
+    for i in 0..warm + reps {
+        let t0 = Instant::now();
+        if in_pool {
+            rayon::scope(|_| update());
+        } else {
+            update();
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
         if i >= warm {
             times.push(ms);
         }

@@ -5,7 +5,8 @@
 //!     cargo bench -p reverie-nn --bench kernels -- <w1|w1layers|w2|w3|w4|peak|convgemm> [--mode fast|ref]
 //!         [--reps N] [--warmup N] [--batch N] [--depth 48] [--cands 512] ...
 //!
-//! Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the environment.
+//! Threads: set RAYON_NUM_THREADS (and CANDLE_NUM_THREADS) in the environment. The workload runs on
+//! a worker of rayon's pool, as training does (`--in-pool 0`: on the main thread).
 //! Prints one JSON line per measurement, like the torch script: fw, bench, variant, threads,
 //! median_ms, min_ms, reps, all_ms, and `gmacs` (multiply-adds of one call, ×1e9).
 //! `scripts/bench_kernels.py` interleaves these runs with the torch reference.
@@ -767,7 +768,7 @@ fn main() -> Result<()> {
     if malloc && !kernels::tune_allocator() {
         eprintln!("tune_allocator: not applied on this platform");
     }
-    match which.as_str() {
+    let run = || match which.as_str() {
         "w1" => w1(&a, &mode),
         "w1layers" => w1layers(&a, &mode),
         "w2" => w2(&a, &mode),
@@ -779,5 +780,12 @@ fn main() -> Result<()> {
             eprintln!("unknown workload {other}");
             Ok(())
         }
+    };
+    // As `reverie train` and a planning step of the step API, the workload runs on a worker of
+    // rayon's pool (`rayon::scope` from outside it); `--in-pool 0`: on the main thread.
+    if a.get("in-pool", 1) == 1 {
+        rayon::scope(|_| run())
+    } else {
+        run()
     }
 }

@@ -347,49 +347,61 @@ fn execute(cli: &Cli, a: &TrainArgs, mut cfg: Config, dir: PathBuf, what: &str) 
     if std::env::var_os("REVERIE_TUNE_MALLOC").is_none_or(|v| v != "0") {
         reverie_nn::kernels::tune_allocator();
     }
-    let registry = cli.registry()?;
-    let opts = RunOptions {
-        dir: dir.clone(),
-        progress: !a.quiet,
-        device,
-    };
-    let mut t = Trainer::new(cfg, registry, &opts)?;
-    let compute: Vec<String> = t
-        .compute()
-        .iter()
-        .map(|(k, v)| format!("{k} {v}"))
-        .collect();
-    eprintln!("compute: {}", compute.join(", "));
-    if a.resume {
-        for (d, e) in t.resume()? {
+    // The trainer lives on a worker of rayon's pool, so the kernels' splits fork there (one half
+    // on this thread) instead of being injected from outside and waited for: at two threads the
+    // actor-critic update 8% and the W3 imagination step 6% faster (BENCHMARKS "The training
+    // loop on a worker"). All of it, from its creation: a pixel env must be stepped on the thread
+    // that made its GL context. Workers get 64 MiB stacks (reserved, touched as used; the main
+    // thread has 8) for candle's recursive graph walks; building the pool fails only if it exists
+    // already, and then it keeps its own.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .stack_size(64 << 20)
+        .build_global();
+    rayon::scope(|_| -> Result<()> {
+        let registry = cli.registry()?;
+        let opts = RunOptions {
+            dir: dir.clone(),
+            progress: !a.quiet,
+            device,
+        };
+        let mut t = Trainer::new(cfg, registry, &opts)?;
+        let compute: Vec<String> = t
+            .compute()
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
+        eprintln!("compute: {}", compute.join(", "));
+        if a.resume {
+            for (d, e) in t.resume()? {
+                eprintln!(
+                    "warning: skipped the damaged checkpoint {}: {e:#}",
+                    d.display()
+                );
+            }
             eprintln!(
-                "warning: skipped the damaged checkpoint {}: {e:#}",
-                d.display()
+                "resumed {} at {} agent steps, {} episodes, {} updates",
+                dir.display(),
+                t.st.step,
+                t.st.episodes,
+                t.agent.updates
+            );
+        } else {
+            eprintln!(
+                "{what} {} parameters into {}",
+                t.agent.store.num_params(),
+                dir.display()
             );
         }
+        t.run()?;
         eprintln!(
-            "resumed {} at {} agent steps, {} episodes, {} updates",
-            dir.display(),
-            t.st.step,
+            "done: {} episodes, {} updates, last return {}, last eval {}",
             t.st.episodes,
-            t.agent.updates
+            t.agent.model_opt.steps(),
+            t.st.last_return.map_or("-".into(), |v| format!("{v:.1}")),
+            t.st.last_eval.map_or("-".into(), |v| format!("{v:.1}"))
         );
-    } else {
-        eprintln!(
-            "{what} {} parameters into {}",
-            t.agent.store.num_params(),
-            dir.display()
-        );
-    }
-    t.run()?;
-    eprintln!(
-        "done: {} episodes, {} updates, last return {}, last eval {}",
-        t.st.episodes,
-        t.agent.model_opt.steps(),
-        t.st.last_return.map_or("-".into(), |v| format!("{v:.1}")),
-        t.st.last_eval.map_or("-".into(), |v| format!("{v:.1}"))
-    );
-    Ok(())
+        Ok(())
+    })
 }
 
 /// Applies `a.b.c=value` overrides to a config through its TOML form.

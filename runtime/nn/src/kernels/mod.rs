@@ -98,8 +98,11 @@ pub fn set_enabled(on: bool) {
 /// op pays page faults, page zeroing and `munmap` (perf on a W1 conv layer step: ~30% of the
 /// samples in the kernel's fault path). This sets `M_MMAP_MAX = 0` (all allocations from the
 /// heap), `M_TRIM_THRESHOLD` = 2 GiB and `M_TOP_PAD` = 256 MiB, so freed blocks are reused
-/// without faults. The process keeps its peak heap resident. Call once at start-up; a no-op
-/// outside Linux/glibc. Returns whether the settings were applied.
+/// without faults, and `M_ARENA_MAX = 1`: glibc gives each further thread an arena of its own,
+/// mmap'd heaps that these settings do not keep resident, so a training loop on a rayon worker
+/// (`reverie train`) would fault again (BENCHMARKS "The training loop on a worker"). The
+/// process keeps its peak heap resident. Call once at start-up, before other threads exist; a
+/// no-op outside Linux/glibc. Returns whether the settings were applied.
 pub fn tune_allocator() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
@@ -109,11 +112,13 @@ pub fn tune_allocator() -> bool {
         const M_TRIM_THRESHOLD: i32 = -1;
         const M_TOP_PAD: i32 = -2;
         const M_MMAP_MAX: i32 = -4;
+        const M_ARENA_MAX: i32 = -8;
         // SAFETY: mallopt only changes glibc malloc tunables; it is thread-safe.
         unsafe {
             mallopt(M_MMAP_MAX, 0) == 1
                 && mallopt(M_TRIM_THRESHOLD, i32::MAX) == 1
                 && mallopt(M_TOP_PAD, 256 << 20) == 1
+                && mallopt(M_ARENA_MAX, 1) == 1
         }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
