@@ -5,7 +5,9 @@ For each round, thread count and workload it runs, one after another: the PyTorc
 (`../shared/bench/torch_reference.py`, or $TORCH_REFERENCE), the candle reference ops
 (`kernels --mode ref`) and reverie's kernels (`kernels --mode fast`), then prints the median of the
 per-run medians as a Markdown table (torch ms, candle ms, reverie ms, ratios) plus every raw
-JSON line to stderr.
+JSON line to stderr. reverie runs each workload on a worker of rayon's pool, as training does; the
+mode `main` runs it on the main thread instead (`--in-pool 0`). candle's own pool gets no workers
+(`CANDLE_NUM_THREADS=1`), as every CLI command sets it.
 
     python3 scripts/bench_kernels.py --rounds 3 --ref-rounds 1 --threads 1,2 --only w1,w2,w3,w4,wm
 
@@ -20,7 +22,8 @@ TORCH_PY = os.environ.get("TORCH_PYTHON", os.path.join(ROOT, ".venv-bench/bin/py
 TORCH_REF = os.environ.get("TORCH_REFERENCE", os.path.join(ROOT, "../shared/bench/torch_reference.py"))
 
 # The allocator setting of `reverie_nn::kernels::tune_allocator`, for binaries that do not call it.
-TUNABLES = "glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647:glibc.malloc.top_pad=268435456"
+TUNABLES = ("glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=2147483647:glibc.malloc.top_pad=268435456"
+            ":glibc.malloc.arena_max=1")
 WM_ARGS = ["--batch", "8", "--seq", "50", "--reps", "2", "--warmup", "1"]
 
 # workload -> (torch args, candle args); shapes identical on both sides. "wm" is the full
@@ -78,7 +81,7 @@ def main():
         for th in a.threads.split(","):
             for w in a.only.split(","):
                 targs, cargs = WORKLOADS[w]
-                env = dict(os.environ, RAYON_NUM_THREADS=th, CANDLE_NUM_THREADS=th,
+                env = dict(os.environ, RAYON_NUM_THREADS=th, CANDLE_NUM_THREADS="1",
                            OMP_NUM_THREADS=th, MKL_NUM_THREADS=th)
                 for mode in a.modes.split(","):
                     if mode == "ref" and rnd >= a.ref_rounds:
@@ -87,10 +90,12 @@ def main():
                         script = [os.path.join(ROOT, targs[0])] + targs[1:] if w == "wm" else [TORCH_REF] + targs
                         rows = run([TORCH_PY] + script + ["--threads", th], env)
                     elif w == "wm":
-                        e = dict(env, REVERIE_KERNELS="1" if mode == "fast" else "0")
-                        if mode == "fast":
+                        e = dict(env, REVERIE_KERNELS="0" if mode == "ref" else "1")
+                        if mode != "ref":
                             e["GLIBC_TUNABLES"] = TUNABLES
-                        rows = run([wm_exe] + cargs, e)
+                        rows = run([wm_exe] + cargs + (["--in-pool", "0"] if mode == "main" else []), e)
+                    elif mode == "main":
+                        rows = run([exe] + cargs + ["--mode", "fast", "--in-pool", "0"], env)
                     else:
                         rows = run([exe] + cargs + ["--mode", mode], env)
                     for r in rows:
@@ -99,18 +104,18 @@ def main():
                             gmacs[r["bench"]] = r["gmacs"]
         sys.stderr.write(f"round {rnd + 1} done; load {os.getloadavg()}\n")
     benches = sorted({b for (b, _, _) in res})
-    print("| workload | threads | torch ms | candle ms | reverie ms | candle/torch | reverie/torch | GMACs |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| workload | threads | torch ms | candle ms | reverie main-thread ms | reverie ms | candle/torch | reverie/torch | GMACs |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for b in benches:
         for th in a.threads.split(","):
             med = {m: statistics.median(res[(b, th, m)]) if res[(b, th, m)] else None
-                   for m in ("torch", "ref", "fast")}
+                   for m in ("torch", "ref", "main", "fast")}
             if b.endswith("_infer"):  # the no-autograd planner, against torch's planning loop
                 base = res[(b[: -len("_infer")], th, "torch")]
                 med["torch"] = statistics.median(base) if base else None
             def f(x): return "–" if x is None else f"{x:.1f}"
             def r(x, y): return "–" if x is None or y is None else f"{x / y:.2f}"
-            print(f"| {b} | {th} | {f(med['torch'])} | {f(med['ref'])} | {f(med['fast'])} | "
+            print(f"| {b} | {th} | {f(med['torch'])} | {f(med['ref'])} | {f(med['main'])} | {f(med['fast'])} | "
                   f"{r(med['ref'], med['torch'])} | {r(med['fast'], med['torch'])} | {gmacs.get(b, 0):.2f} |")
     print(f"\nrounds {a.rounds}, median of per-run medians; load at end {os.getloadavg()}")
 
