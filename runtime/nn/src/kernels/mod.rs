@@ -156,8 +156,9 @@ fn row_chunk(len: usize, width: usize) -> Option<usize> {
     (len >= PAR_MIN && width > 0).then(|| PAR_CHUNK.div_ceil(width))
 }
 
-/// Whether row blocks go to rayon's pool: not when it has one thread, where the calling thread
-/// (outside the pool) would hand every pass to that one worker and wait.
+/// Whether row blocks go to rayon's pool: not when it has one thread, where a caller outside the
+/// pool (a host's thread, the step API) would hand every pass to that one worker and wait, and a
+/// caller on the worker (`reverie train`) would split for nothing.
 fn par_blocks() -> bool {
     rayon::current_num_threads() > 1
 }
