@@ -21,8 +21,8 @@ use std::collections::HashMap;
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::pbe::Pbe;
 use reverie_explorer_common::{
-    check_context_out, check_out, decode_state, device, encode_state, insert_orthogonal_mlp,
-    internal, parse_config, regress_inputs, rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
+    check_context_out, check_out, device, insert_orthogonal_mlp, internal, parse_config,
+    regress_inputs, rms_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
 };
 use reverie_nn::norm::RunningMeanStd;
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
@@ -120,6 +120,7 @@ pub struct Aps {
     feat_dim: usize,
     skill_dim: usize,
     net: TrainNet,
+    pbe: Pbe,
     /// φ on tracked weights (training).
     phi: Phi,
     /// The same weights as detached views (rewards).
@@ -147,17 +148,7 @@ impl Aps {
                 "aps config: `hidden` must be at least 1",
             ));
         }
-        if cfg.knn_k == 0 {
-            return Err(PluginError::config(
-                "aps config: `knn_k` must be at least 1",
-            ));
-        }
-        if !(cfg.knn_clip.is_finite() && cfg.knn_clip >= 0.0) {
-            return Err(PluginError::config(format!(
-                "aps config: `knn_clip` = {} must be finite and >= 0",
-                cfg.knn_clip
-            )));
-        }
+        let pbe = Pbe::new("aps", cfg.knn_k, cfg.knn_clip, cfg.knn_avg)?;
         if feat_dim == 0 {
             return Err(PluginError::invalid("aps: dims.feat_dim is 0"));
         }
@@ -176,6 +167,7 @@ impl Aps {
             feat_dim: f,
             skill_dim: k,
             net,
+            pbe,
             phi,
             view,
             rms: RunningMeanStd::default(),
@@ -208,10 +200,7 @@ impl Aps {
         tensors: &HashMap<String, Tensor>,
         prefix: &str,
     ) -> PluginResult<()> {
-        self.net
-            .store
-            .load_from(tensors, prefix)
-            .map_err(|e| PluginError::invalid(format!("aps set_params: {e}")))
+        self.net.set_params(tensors, prefix, "aps")
     }
 
     fn inputs<'a>(&self, inputs: &Inputs<'a>, lead: &str) -> PluginResult<(Seq<'a>, Seq<'a>)> {
@@ -274,26 +263,15 @@ impl Aps {
         context: &[f32],
         n: usize,
     ) -> PluginResult<(Vec<f32>, Vec<f32>)> {
-        let k = self.cfg.knn_k;
-        if n < k {
-            return Err(PluginError::invalid(format!(
-                "aps reward: {n} imagined states, but each needs knn_k = {k} neighbours (itself \
-                 included); pass at least {k} states or lower `knn_k`"
-            )));
-        }
+        self.pbe.check_points("aps", n)?;
         let kd = self.skill_dim;
         let rep = self.features(feat, n)?;
-        let pbe = Pbe {
-            k,
-            clip: self.cfg.knn_clip,
-            avg: self.cfg.knn_avg,
-        };
         let rms = if self.cfg.knn_rms {
             Some(&mut self.rms)
         } else {
             None
         };
-        let entropy = pbe.rewards(&rep, n, kd, rms);
+        let entropy = self.pbe.rewards(&rep, n, kd, rms);
         let task = rep
             .chunks_exact(kd)
             .zip(context.chunks_exact(kd))
@@ -422,34 +400,20 @@ impl Explorer for Aps {
     }
 
     fn save(&self) -> PluginResult<Vec<u8>> {
-        let mut tensors = Vec::new();
-        let mut meta = HashMap::new();
-        self.net.save_into(&mut tensors, &mut meta)?;
-        meta.insert("trains".into(), self.trains.to_string());
-        meta.insert("rewards".into(), self.rewards.to_string());
-        meta.insert("rng".into(), rng_meta(&self.rng));
-        meta.insert("rms_mean".into(), format!("{:?}", self.rms.mean));
-        meta.insert("rms_var".into(), format!("{:?}", self.rms.var));
-        meta.insert("rms_count".into(), format!("{:?}", self.rms.count));
-        encode_state(ID, STATE_VERSION, &tensors, meta)
+        let mut meta = HashMap::from([("rewards".to_string(), self.rewards.to_string())]);
+        rms_meta(&mut meta, "rms", &self.rms);
+        self.net
+            .save_state(ID, STATE_VERSION, self.trains, &self.rng, vec![], meta)
     }
 
     fn load(&mut self, blob: &[u8]) -> PluginResult<()> {
-        let s = decode_state(blob, ID, STATE_VERSION)?;
-        let names = self.net.state_names();
-        s.expect_names(names.iter().map(String::as_str))?;
-        let trains = s.parse("trains")?;
-        let rewards = s.parse("rewards")?;
-        let rng = s.rng("rng")?;
-        let rms = RunningMeanStd {
-            mean: s.parse("rms_mean")?,
-            var: s.parse("rms_var")?,
-            count: s.parse("rms_count")?,
-        };
-        self.net.load_from(&s)?;
-        self.trains = trains;
+        let s = self.net.open_state(blob, ID, STATE_VERSION, &[])?;
+        let rewards = s.blob.parse("rewards")?;
+        let rms = s.blob.rms("rms")?;
+        self.net.load_from(&s.blob)?;
+        self.trains = s.trains;
         self.rewards = rewards;
-        self.rng = rng;
+        self.rng = s.rng;
         self.rms = rms;
         // Metrics of a reward call before the checkpoint are not carried over.
         self.last = None;

@@ -42,27 +42,22 @@ impl Default for AptConfig {
 /// The APT explorer.
 pub struct Apt {
     cfg: AptConfig,
+    pbe: Pbe,
     deter_dim: usize,
 }
 
 impl Apt {
     /// An explorer for `deter_dim`-dimensional states.
     pub fn new(cfg: AptConfig, deter_dim: usize) -> PluginResult<Self> {
-        if cfg.knn_k == 0 {
-            return Err(PluginError::config(
-                "apt config: `knn_k` must be at least 1",
-            ));
-        }
-        if !(cfg.knn_clip.is_finite() && cfg.knn_clip >= 0.0) {
-            return Err(PluginError::config(format!(
-                "apt config: `knn_clip` = {} must be finite and >= 0",
-                cfg.knn_clip
-            )));
-        }
+        let pbe = Pbe::new("apt", cfg.knn_k, cfg.knn_clip, cfg.knn_avg)?;
         if deter_dim == 0 {
             return Err(PluginError::invalid("apt: dims.deter_dim is 0"));
         }
-        Ok(Apt { cfg, deter_dim })
+        Ok(Apt {
+            cfg,
+            pbe,
+            deter_dim,
+        })
     }
 
     /// The config in use.
@@ -72,20 +67,9 @@ impl Apt {
 
     /// The reward of each of the `n` points of `x` (`[n, deter_dim]`).
     pub fn rewards(&self, x: &[f32], n: usize) -> PluginResult<Vec<f32>> {
-        let k = self.cfg.knn_k;
-        if n < k {
-            return Err(PluginError::invalid(format!(
-                "apt reward: {n} imagined states, but each needs knn_k = {k} neighbours (itself \
-                 included); pass at least {k} states or lower `knn_k`"
-            )));
-        }
-        let pbe = Pbe {
-            k,
-            clip: self.cfg.knn_clip,
-            avg: self.cfg.knn_avg,
-        };
+        self.pbe.check_points("apt", n)?;
         // knn_rms is false for APT: no running-mean division.
-        Ok(pbe.rewards(x, n, self.deter_dim, None))
+        Ok(self.pbe.rewards(x, n, self.deter_dim, None))
     }
 }
 

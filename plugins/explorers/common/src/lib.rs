@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, Var};
+use reverie_nn::norm::RunningMeanStd;
 use reverie_nn::optim::StepInfo;
 use reverie_nn::{Adam, AdamConfig, ParamStore, Rng};
 use reverie_sdk::author::{Inputs, OutTensor};
@@ -381,6 +382,15 @@ impl StateBlob {
         Ok(Rng::from_state(st))
     }
 
+    /// A running mean/std written with [`rms_meta`].
+    pub fn rms(&self, key: &str) -> PluginResult<RunningMeanStd> {
+        Ok(RunningMeanStd {
+            mean: self.parse(&format!("{key}_mean"))?,
+            var: self.parse(&format!("{key}_var"))?,
+            count: self.parse(&format!("{key}_count"))?,
+        })
+    }
+
     /// Checks that the blob holds exactly `expected` tensors (names), so state from another
     /// configuration is refused before anything is overwritten.
     pub fn expect_names<'n>(
@@ -436,6 +446,14 @@ impl StateBlob {
 pub fn rng_meta(rng: &Rng) -> String {
     let s = rng.state();
     format!("{},{},{},{}", s[0], s[1], s[2], s[3])
+}
+
+/// A running mean/std as the metadata `{key}_mean`, `{key}_var` and `{key}_count` (exact: Rust's
+/// shortest round-trip form of each f64).
+pub fn rms_meta(meta: &mut HashMap<String, String>, key: &str, rms: &RunningMeanStd) {
+    meta.insert(format!("{key}_mean"), format!("{:?}", rms.mean));
+    meta.insert(format!("{key}_var"), format!("{:?}", rms.var));
+    meta.insert(format!("{key}_count"), format!("{:?}", rms.count));
 }
 
 /// Every variable of `store` as `(prefix + name, copy)`.
@@ -604,6 +622,59 @@ impl TrainNet {
         v
     }
 
+    /// Overwrites every parameter from `tensors[prefix + name]` (fixtures, tests); `plugin`
+    /// names the explorer in the error.
+    pub fn set_params(
+        &mut self,
+        tensors: &HashMap<String, Tensor>,
+        prefix: &str,
+        plugin: &str,
+    ) -> PluginResult<()> {
+        self.store
+            .load_from(tensors, prefix)
+            .map_err(|e| PluginError::invalid(format!("{plugin} set_params: {e}")))
+    }
+
+    /// The state blob ([`encode_state`]) of an explorer that trains this network: the network
+    /// (parameters and Adam moments), the explorer's update count `trains` and its RNG, beside
+    /// the plugin's own `tensors` and `meta`.
+    pub fn save_state(
+        &self,
+        plugin_id: &str,
+        version: u32,
+        trains: u64,
+        rng: &Rng,
+        mut tensors: Vec<(String, Tensor)>,
+        mut meta: HashMap<String, String>,
+    ) -> PluginResult<Vec<u8>> {
+        self.save_into(&mut tensors, &mut meta)?;
+        meta.insert("trains".into(), trains.to_string());
+        meta.insert("rng".into(), rng_meta(rng));
+        encode_state(plugin_id, version, &tensors, meta)
+    }
+
+    /// Decodes a blob of [`save_state`](Self::save_state): it must hold exactly this network's
+    /// tensors and the plugin's `extra` ones, and its update count and RNG must parse. Nothing is
+    /// restored here: the plugin reads its own entries first, then restores the network
+    /// ([`load_from`](Self::load_from)) and the rest, so that a refused blob leaves the explorer
+    /// as it was.
+    pub fn open_state(
+        &self,
+        blob: &[u8],
+        plugin_id: &str,
+        version: u32,
+        extra: &[String],
+    ) -> PluginResult<TrainedState> {
+        let blob = decode_state(blob, plugin_id, version)?;
+        let names = self.state_names();
+        blob.expect_names(names.iter().chain(extra).map(String::as_str))?;
+        Ok(TrainedState {
+            trains: blob.parse("trains")?,
+            rng: blob.rng("rng")?,
+            blob,
+        })
+    }
+
     /// Restores what [`save_into`](Self::save_into) wrote (shapes checked first).
     pub fn load_from(&mut self, blob: &StateBlob) -> PluginResult<()> {
         blob.check_shapes(&self.store, "param.")?;
@@ -613,6 +684,16 @@ impl TrainNet {
             .load_state(&blob.tensors, "adam.", steps)
             .map_err(|e| blob.err(e.to_string()))
     }
+}
+
+/// A blob of [`TrainNet::save_state`], read but not yet restored.
+pub struct TrainedState {
+    /// The blob, for the plugin's own entries and for [`TrainNet::load_from`].
+    pub blob: StateBlob,
+    /// The update count.
+    pub trains: u64,
+    /// The RNG.
+    pub rng: Rng,
 }
 
 /// The f32 values of a tensor (flattened).
@@ -673,6 +754,77 @@ mod tests {
             .unwrap();
         assert!(e.message.contains("payload bytes"), "{}", e.message);
         assert!(decode_state(b"nope", "org.x", 3).is_err());
+    }
+
+    fn net(shape: &[usize], seed: u64) -> TrainNet {
+        let (mut store, mut rng) = (ParamStore::new(), Rng::new(seed));
+        insert_orthogonal(&mut store, &Device::Cpu, &mut rng, "w", shape, 1.0).unwrap();
+        TrainNet::new(store, AdamConfig::default()).unwrap()
+    }
+
+    fn params(net: &TrainNet) -> Vec<f32> {
+        to_vec(net.store.vars()[0].1.as_tensor()).unwrap()
+    }
+
+    #[test]
+    fn a_trained_explorers_state_round_trips_and_a_refused_one_changes_nothing() {
+        let mut trained = net(&[3, 2], 1);
+        let loss = trained.store.vars()[0]
+            .1
+            .as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        trained.step(&loss).unwrap();
+        let rng = Rng::new(9);
+        let rms = RunningMeanStd {
+            mean: 0.1,
+            var: 2.0 / 3.0,
+            count: 12.0001,
+        };
+        let mut meta = HashMap::new();
+        rms_meta(&mut meta, "rms", &rms);
+        let extra = vec![(
+            "target.w".to_string(),
+            Tensor::new(&[5f32], &Device::Cpu).unwrap(),
+        )];
+        let blob = trained
+            .save_state("org.x", 2, 17, &rng, extra, meta)
+            .unwrap();
+
+        let mut fresh = net(&[3, 2], 2);
+        let s = fresh
+            .open_state(&blob, "org.x", 2, &["target.w".to_string()])
+            .unwrap();
+        assert_eq!((s.trains, s.rng.state()), (17, rng.state()));
+        assert_eq!(s.blob.rms("rms").unwrap(), rms);
+        fresh.load_from(&s.blob).unwrap();
+        assert_eq!(params(&fresh), params(&trained));
+        assert_eq!(fresh.opt.state_tensors("a").unwrap().1, 1);
+
+        // Without the plugin's own tensor named, or from a net of another shape: refused,
+        // and the net keeps its parameters.
+        let before = params(&fresh);
+        let e = fresh.open_state(&blob, "org.x", 2, &[]).err().unwrap();
+        assert!(
+            e.message.contains("unexpected tensor `target.w`"),
+            "{}",
+            e.message
+        );
+        let mut other = net(&[2, 3], 3);
+        let other_before = params(&other);
+        let s = other
+            .open_state(&blob, "org.x", 2, &["target.w".to_string()])
+            .unwrap();
+        let e = other.load_from(&s.blob).unwrap_err();
+        assert!(
+            e.message.contains("tensor `param.w` is [3, 2]"),
+            "{}",
+            e.message
+        );
+        assert_eq!(params(&other), other_before);
+        assert_eq!(params(&fresh), before);
     }
 
     #[derive(serde::Deserialize, Default, Debug)]

@@ -11,6 +11,7 @@
 //! the n k-th distances. Only its mean is used (the variance is kept as the reference keeps it).
 
 use reverie_nn::norm::RunningMeanStd;
+use reverie_sdk::{PluginError, PluginResult};
 
 use crate::knn::knn_distances;
 
@@ -26,6 +27,34 @@ pub struct Pbe {
 }
 
 impl Pbe {
+    /// The settings, checked: `k ≥ 1`, `clip` finite and ≥ 0 (`plugin` names the explorer whose
+    /// config holds them in the error).
+    pub fn new(plugin: &str, k: usize, clip: f64, avg: bool) -> PluginResult<Pbe> {
+        if k == 0 {
+            return Err(PluginError::config(format!(
+                "{plugin} config: `knn_k` must be at least 1"
+            )));
+        }
+        if !(clip.is_finite() && clip >= 0.0) {
+            return Err(PluginError::config(format!(
+                "{plugin} config: `knn_clip` = {clip} must be finite and >= 0"
+            )));
+        }
+        Ok(Pbe { k, clip, avg })
+    }
+
+    /// Refuses a set of `n` points too small for k neighbours each.
+    pub fn check_points(&self, plugin: &str, n: usize) -> PluginResult<()> {
+        let k = self.k;
+        if n < k {
+            return Err(PluginError::invalid(format!(
+                "{plugin} reward: {n} imagined states, but each needs knn_k = {k} neighbours \
+                 (itself included); pass at least {k} states or lower `knn_k`"
+            )));
+        }
+        Ok(())
+    }
+
     /// The reward of each of the `n` points `x` (`[n, d]` row-major); `rms`: divide the distances
     /// by this running mean, updated first with this call's distances (`knn_rms`). Requires
     /// `1 ≤ k ≤ n`.

@@ -14,8 +14,8 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::{
-    check_out, decode_state, device, encode_state, insert_orthogonal_mlp, internal, parse_config,
-    rng_meta, same_lead, seq_input, to_vec, Seq, TrainNet,
+    check_out, device, insert_orthogonal_mlp, internal, parse_config, same_lead, seq_input, to_vec,
+    Seq, TrainNet,
 };
 use reverie_nn::{AdamConfig, Linear, ParamStore, Rng, Vb};
 use reverie_sdk::author::{Inputs, OutTensor};
@@ -147,10 +147,7 @@ impl Icm {
         tensors: &HashMap<String, Tensor>,
         prefix: &str,
     ) -> PluginResult<()> {
-        self.net
-            .store
-            .load_from(tensors, prefix)
-            .map_err(|e| PluginError::invalid(format!("icm set_params: {e}")))
+        self.net.set_params(tensors, prefix, "icm")
     }
 
     fn batch<'a>(&self, inputs: &Inputs<'a>) -> PluginResult<(Seq<'a>, Seq<'a>)> {
@@ -266,23 +263,16 @@ impl Explorer for Icm {
     }
 
     fn save(&self) -> PluginResult<Vec<u8>> {
-        let mut tensors = Vec::new();
-        let mut meta = HashMap::new();
-        self.net.save_into(&mut tensors, &mut meta)?;
-        meta.insert("trains".into(), self.trains.to_string());
-        meta.insert("rng".into(), rng_meta(&self.rng));
-        encode_state(ID, STATE_VERSION, &tensors, meta)
+        let meta = HashMap::new();
+        self.net
+            .save_state(ID, STATE_VERSION, self.trains, &self.rng, vec![], meta)
     }
 
     fn load(&mut self, blob: &[u8]) -> PluginResult<()> {
-        let s = decode_state(blob, ID, STATE_VERSION)?;
-        let names = self.net.state_names();
-        s.expect_names(names.iter().map(String::as_str))?;
-        let trains = s.parse("trains")?;
-        let rng = s.rng("rng")?;
-        self.net.load_from(&s)?;
-        self.trains = trains;
-        self.rng = rng;
+        let s = self.net.open_state(blob, ID, STATE_VERSION, &[])?;
+        self.net.load_from(&s.blob)?;
+        self.trains = s.trains;
+        self.rng = s.rng;
         Ok(())
     }
 }

@@ -12,8 +12,8 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, Var};
 use reverie_explorer_common::{
-    check_out, decode_state, device, encode_state, grad_reward, internal, parse_config, rng_meta,
-    same_lead, seq_input, to_vec, vjp_output, TrainNet,
+    check_out, device, grad_reward, internal, parse_config, same_lead, seq_input, to_vec,
+    vjp_output, TrainNet,
 };
 use reverie_nn::{AdamConfig, Mlp, ParamStore, Rng, Vb};
 use reverie_sdk::author::{Inputs, OutTensor, TensorRef};
@@ -123,10 +123,7 @@ impl Lbs {
         tensors: &HashMap<String, Tensor>,
         prefix: &str,
     ) -> PluginResult<()> {
-        self.net
-            .store
-            .load_from(tensors, prefix)
-            .map_err(|e| PluginError::invalid(format!("lbs set_params: {e}")))
+        self.net.set_params(tensors, prefix, "lbs")
     }
 
     /// Predictions `[rows]` for `x` `[rows, F]` on the detached weights.
@@ -252,23 +249,16 @@ impl Explorer for Lbs {
     }
 
     fn save(&self) -> PluginResult<Vec<u8>> {
-        let mut tensors = Vec::new();
-        let mut meta = HashMap::new();
-        self.net.save_into(&mut tensors, &mut meta)?;
-        meta.insert("trains".into(), self.trains.to_string());
-        meta.insert("rng".into(), rng_meta(&self.rng));
-        encode_state(ID, STATE_VERSION, &tensors, meta)
+        let meta = HashMap::new();
+        self.net
+            .save_state(ID, STATE_VERSION, self.trains, &self.rng, vec![], meta)
     }
 
     fn load(&mut self, blob: &[u8]) -> PluginResult<()> {
-        let s = decode_state(blob, ID, STATE_VERSION)?;
-        let names = self.net.state_names();
-        s.expect_names(names.iter().map(String::as_str))?;
-        let trains = s.parse("trains")?;
-        let rng = s.rng("rng")?;
-        self.net.load_from(&s)?;
-        self.trains = trains;
-        self.rng = rng;
+        let s = self.net.open_state(blob, ID, STATE_VERSION, &[])?;
+        self.net.load_from(&s.blob)?;
+        self.trains = s.trains;
+        self.rng = s.rng;
         Ok(())
     }
 }

@@ -16,8 +16,8 @@ use std::collections::HashMap;
 
 use candle_core::{Device, Tensor, D};
 use reverie_explorer_common::{
-    check_out, decode_state, device, encode_state, insert_orthogonal, insert_zeros, internal,
-    params_to_tensors, parse_config, rng_meta, seq_input, to_vec, Seq, TrainNet,
+    check_out, device, insert_orthogonal, insert_zeros, internal, params_to_tensors, parse_config,
+    rms_meta, seq_input, to_vec, Seq, TrainNet,
 };
 use reverie_nn::layers::elu;
 use reverie_nn::norm::RunningMeanStd;
@@ -486,46 +486,30 @@ impl Explorer for Rnd {
     }
 
     fn save(&self) -> PluginResult<Vec<u8>> {
-        let mut tensors = params_to_tensors(&self.target_store, "target.")?;
-        let mut meta = HashMap::new();
-        self.net.save_into(&mut tensors, &mut meta)?;
-        meta.insert("trains".into(), self.trains.to_string());
-        meta.insert("rng".into(), rng_meta(&self.rng));
-        meta.insert("rms_mean".into(), format!("{:?}", self.rms.mean));
-        meta.insert("rms_var".into(), format!("{:?}", self.rms.var));
-        meta.insert("rms_count".into(), format!("{:?}", self.rms.count));
-        meta.insert(
-            "last_reward_mean".into(),
+        let target = params_to_tensors(&self.target_store, "target.")?;
+        let mut meta = HashMap::from([(
+            "last_reward_mean".to_string(),
             format!("{:?}", self.last_reward_mean),
-        );
-        encode_state(ID, STATE_VERSION, &tensors, meta)
+        )]);
+        rms_meta(&mut meta, "rms", &self.rms);
+        self.net
+            .save_state(ID, STATE_VERSION, self.trains, &self.rng, target, meta)
     }
 
     fn load(&mut self, blob: &[u8]) -> PluginResult<()> {
-        let s = decode_state(blob, ID, STATE_VERSION)?;
-        let mut names = self.net.state_names();
-        names.extend(
-            self.target_store
-                .vars()
-                .iter()
-                .map(|(n, _)| format!("target.{n}")),
-        );
-        s.expect_names(names.iter().map(String::as_str))?;
-        s.check_shapes(&self.target_store, "target.")?;
-        let rms = RunningMeanStd {
-            mean: s.parse("rms_mean")?,
-            var: s.parse("rms_var")?,
-            count: s.parse("rms_count")?,
-        };
-        let last: f64 = s.parse("last_reward_mean")?;
-        let trains = s.parse("trains")?;
-        let rng = s.rng("rng")?;
-        self.net.load_from(&s)?;
-        s.load_params(&self.target_store, "target.")?;
+        let target: Vec<String> = (self.target_store.vars().iter())
+            .map(|(n, _)| format!("target.{n}"))
+            .collect();
+        let s = self.net.open_state(blob, ID, STATE_VERSION, &target)?;
+        s.blob.check_shapes(&self.target_store, "target.")?;
+        let rms = s.blob.rms("rms")?;
+        let last: f64 = s.blob.parse("last_reward_mean")?;
+        self.net.load_from(&s.blob)?;
+        s.blob.load_params(&self.target_store, "target.")?;
         self.rms = rms;
         self.last_reward_mean = last;
-        self.trains = trains;
-        self.rng = rng;
+        self.trains = s.trains;
+        self.rng = s.rng;
         Ok(())
     }
 }
