@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Interleaved side-by-side timing of reverie's kernels against PyTorch (issue 5).
+"""Interleaved side-by-side timing of reverie's kernels against PyTorch.
 
 For each round, thread count and workload it runs, one after another: the PyTorch reference
 (`../shared/bench/torch_reference.py`, or $TORCH_REFERENCE), the candle reference ops

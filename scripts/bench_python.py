@@ -1,4 +1,4 @@
-"""The Python module's overhead per step (issue 11): `Agent.step(obs, out=a)` timed from Python
+"""The Python module's overhead per step: `Agent.step(obs, out=a)` timed from Python
 against the same `Agent::step` calls timed inside Rust (`Agent._rust_step_seconds`), interleaved,
 medians over rounds.
 

@@ -2,7 +2,7 @@
 """Reference side of the replay-sampling benchmark (started and driven by
 `cargo bench -p reverie --bench replay`, which alternates rounds with its own measurements).
 
-Does what URLB's DreamerV2 replay (`dreamer_replay.py`, seed-code §3) does, in numpy only:
+Does what URLB's DreamerV2 replay (`dreamer_replay.py`, reference notes §3) does, in numpy only:
 episodes saved as compressed .npz files and held in memory as numpy arrays after loading,
 observation (3, 64, 64) uint8 or (24,) float32, action (6,), reward (1,), discount (1,); a
 sequence is an episode uniformly over episodes, a start uniformly in [0, len - length],

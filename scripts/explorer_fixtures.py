@@ -2,7 +2,7 @@
 """Fidelity fixtures for the Rust explorer plugins (plugins/explorers/{lbs,p2e,icm,rnd,apt,diayn,aps}).
 
 An independent PyTorch implementation of the seven explorers, written from the spec
-(shared/reference/seed-code.md §7.1-7.7, quirks Q4-Q6), on tiny shapes. For each explorer it writes
+(docs/reference-notes.md §7.1-7.7, quirks Q4-Q6), on tiny shapes. For each explorer it writes
 plugins/explorers/<name>/tests/fixtures/<name>.safetensors with
 
   w.<param>        initial weights in the plugin's layout (Linear weights stored (in, out))
@@ -17,7 +17,7 @@ plugins/explorers/<name>/tests/fixtures/<name>.safetensors with
 The optimiser is written out here as the Rust `reverie_nn::Adam` runs it (runtime/nn/src/optim.rs):
 global-norm clip (scale clip / (norm + 1e-6) when below 1), then decoupled multiplicative decay
 w <- (1 - wd) w on every parameter, then torch's Adam step (beta 0.9 / 0.999, bias-corrected, eps
-after the sqrt): lr 3e-4, eps 1e-5, clip 100, wd 1e-6 (the world model's optimiser, seed-code §5.7).
+after the sqrt): lr 3e-4, eps 1e-5, clip 100, wd 1e-6 (the world model's optimiser, reference notes §5.7).
 
 Inputs are drawn in float32 and the computation runs in float64, so the fixture is the exact math
 on exactly the inputs the Rust side reads. Run with the bench venv:

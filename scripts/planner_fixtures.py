@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fidelity fixture for the dyna-mpc planner (plugins/planners/dyna-mpc, core in plugins/planners/common).
 
-An independent PyTorch twin of seed-code §10 (`DreamerAgent.plan`), written from the spec in the
+An independent PyTorch twin of reference notes §10 (`DreamerAgent.plan`), written from the spec in the
 reference's own layout ((H, N, A) tensors, torch.topk, numpy-style categorical draw), on tiny shapes
 with a quadratic toy return V(seq) = -scale * sum_t |a_t - target_t|^2 in place of the world model's
 lambda-return. The random numbers are drawn here (torch generator, fixed seed) and written into the

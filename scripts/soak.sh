@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Soak test (issue 14, item 6): the `tiny` preset on the point mass trained twice with the same
+# Soak test: the `tiny` preset on the point mass trained twice with the same
 # seed — once uninterrupted (run A, its RSS sampled every 5 s for the leak slope) and once
 # SIGKILLed at random moments and resumed each time (run B; a fresh start in the same folder
 # when no checkpoint was written yet) — then: B's final weights and metric records must equal

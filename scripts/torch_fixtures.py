@@ -1,6 +1,6 @@
 """PyTorch reference for reverie's DreamerV2 world model and actor-critic, on tiny shapes.
 
-Implements the forward pass and losses of reference/seed-code.md §5-6 independently of the Rust
+Implements the forward pass and losses of docs/reference-notes.md §5-6 independently of the Rust
 code, with PyTorch's own primitives (F.layer_norm, torch.distributions KL / log-prob / entropy,
 conv2d / conv_transpose2d), and writes fixtures that the Rust tests compare against:
 

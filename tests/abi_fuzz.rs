@@ -1,5 +1,5 @@
-//! The first-party plugins driven through their C ABI as a careless C host would drive them
-//! (issue 14 item 5): each library opened with `dlopen`, its entry and vtables read raw, and its
+//! The first-party plugins driven through their C ABI as a careless C host would drive them:
+//! each library opened with `dlopen`, its entry and vtables read raw, and its
 //! calls made with malformed structs — stamps too small, NULL lists and buffers behind nonzero
 //! counts, unknown, missing and repeated input names, wrong ranks, dtypes and dimensions
 //! (negative, zero, off by one), non-finite values, metric rooms of every capacity, output

@@ -1,4 +1,4 @@
-//! Mutation fuzzing of the parsers a user's files reach (issue 14 item 5), bounded in time:
+//! Mutation fuzzing of the parsers a user's files reach, bounded in time:
 //! a checkpoint through `Agent::open`, a config TOML through `Config::from_toml` and
 //! `validate`, a plugin manifest through `Manifest::read`, and a replay episode file through
 //! `Replay::open`, `read_episode` and `sample`. Each input is a real file of the tiny preset,

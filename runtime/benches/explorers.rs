@@ -4,9 +4,9 @@
 //!
 //!     cargo bench -p reverie --bench explorers -- --only lbs,p2e --reps 3 --warmup 1
 //!
-//! Shapes (seed-code §5-7): replayed batch B×T = 50×50, imagination N×(H+1) = 2500×16, feat 1224
-//! (one-hot stoch 32×32 then deter 200), embed 1536, action 6, frames 3×64×64; every explorer at
-//! its README's defaults (empty config). Calls per update, in the host's order
+//! Shapes (reference notes §5-7): replayed batch B×T = 50×50, imagination N×(H+1) = 2500×16, feat
+//! 1224 (one-hot stoch 32×32 then deter 200), embed 1536, action 6, frames 3×64×64; every explorer
+//! at its README's defaults (empty config). Calls per update, in the host's order
 //! (runtime/src/train/explore.rs): icm, rnd `train` + `relabel` on the replayed batch; lbs, p2e,
 //! diayn, aps `train` on the batch and the world-model outputs; lbs, p2e, apt, diayn, aps
 //! `reward` on the imagined states; lbs, p2e, diayn `reward_vjp` w.r.t. `feat`. Contexts (diayn,

@@ -1,4 +1,4 @@
-//! The C API's overhead per step (issue 11): `rv_agent_step` — the exported function a C host
+//! The C API's overhead per step: `rv_agent_step` — the exported function a C host
 //! calls, with its argument checks, handle lookup, per-agent lock and panic guard — against
 //! `Agent::step` on a second agent opened from the same checkpoint with the same seed, fed the
 //! same observation. Steps alternate between the two, each timed alone; the median step of each

@@ -10,8 +10,9 @@ use crate::layers::{log_softmax, softmax};
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_7;
 
 /// Samples one category per group with the Gumbel-max trick from uniform noise `u` (same shape as
-/// `logits`, values in (0, 1)) and adds `probs − sg(probs)` (straight-through; seed-code §5.3).
-/// `logits`: (..., classes). The forward value is exactly one-hot; the gradient is that of probs.
+/// `logits`, values in (0, 1)) and adds `probs − sg(probs)` (straight-through;
+/// reference notes §5.3). `logits`: (..., classes). The forward value is exactly one-hot; the
+/// gradient is that of probs.
 pub fn onehot_st(logits: &Tensor, u: &Tensor) -> Result<Tensor> {
     if kernels::applies(logits) {
         return kernels::onehot_st(logits, u);
@@ -67,7 +68,8 @@ pub fn unit_normal_log_prob(x: &Tensor, mean: &Tensor, event_dims: usize) -> Res
 
 /// The reference's actor distribution: `Independent(TruncatedNormal(μ, σ, −1, 1), 1)` where the
 /// sample is `clamp(μ + σ·ε, −1 + 1e-6, 1 − 1e-6)` with a straight-through gradient, while
-/// log-prob and entropy are those of the untruncated Normal (seed-code §6.1). Event dim: last.
+/// log-prob and entropy are those of the untruncated Normal (reference notes §6.1).
+/// Event dim: last.
 #[derive(Clone, Debug)]
 pub struct TruncNormal {
     pub mean: Tensor,

@@ -348,7 +348,7 @@ pub struct ConvTranspose2d {
 impl ConvTranspose2d {
     pub fn new(vb: &mut Vb, cin: usize, cout: usize, k: usize, stride: usize) -> Result<Self> {
         // torch computes ConvTranspose2d's fan_in from weight.size(1) = out_channels
-        // (reference seed-code §5.8).
+        // (reference notes §5.8).
         let fan_in = cout * k * k;
         let w = vb.get("weight", &[cin, cout, k, k], torch_bound(fan_in))?;
         let b = vb.get("bias", &[cout], torch_bound(fan_in))?;
@@ -380,7 +380,7 @@ impl LayerNorm {
     }
 }
 
-/// DreamerV2's layer-norm GRU cell (seed-code §5.3): parts = LN(Linear(cat(x, h))) split into
+/// DreamerV2's layer-norm GRU cell (reference notes §5.3): parts = LN(Linear(cat(x, h))) split into
 /// reset, candidate, update; reset = σ(r); cand = tanh(reset·c); update = σ(u + update_bias);
 /// h' = update·cand + (1 − update)·h. The Linear has a bias, as in the reference
 /// (`bias = norm is not None`).

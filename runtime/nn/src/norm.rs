@@ -3,8 +3,8 @@
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
 
-/// DreamerV2's `StreamNorm` (seed-code §6.3): `mag ← m·mag + (1−m)·mean(|x|)` (mag starts at 1
-/// and is updated with the current batch first), then `x / (mag + eps) · scale`. Momentum 1.0
+/// DreamerV2's `StreamNorm` (reference notes §6.3): `mag ← m·mag + (1−m)·mean(|x|)` (mag starts at
+/// 1 and is updated with the current batch first), then `x / (mag + eps) · scale`. Momentum 1.0
 /// disables it, but it still divides by (1 + eps), as the reference does (quirk Q14).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct StreamNorm {

@@ -1,5 +1,5 @@
-//! Adam as the reference's `Optimizer` class runs it (seed-code §5.7): global-norm clipping of
-//! the gradients, then decoupled *multiplicative* weight decay on every parameter
+//! Adam as the reference's `Optimizer` class runs it (reference notes §5.7): global-norm clipping
+//! of the gradients, then decoupled *multiplicative* weight decay on every parameter
 //! (`w ← (1 − wd)·w`, not scaled by the learning rate; biases and norms included, quirk Q15),
 //! then a torch-style Adam step (β 0.9/0.999, bias-corrected, eps added after the sqrt).
 

@@ -1,4 +1,4 @@
-//! The precision of a model's matrix products: its Linears and its convolutions (issue 16).
+//! The precision of a model's matrix products: its Linears and its convolutions.
 //!
 //! [`Precision::Bf16`] gives those products PyTorch autocast's numerics: both operands rounded
 //! to bfloat16 (round to nearest even), each product of two bf16 values exact in f32, the sums
@@ -10,7 +10,7 @@
 //! The numbers are the same on every CPU. [`engine`] says what computes them: the f32 FMA
 //! units on operands rounded first (the only engine written so far), which is what a CPU
 //! without AMX or AVX512-BF16 runs. [`bf16_hardware`] says what the CPU offers; the AMX and
-//! AVX512-BF16 kernels are the next step of issue 16.
+//! AVX512-BF16 kernels are not written yet.
 
 use std::sync::OnceLock;
 

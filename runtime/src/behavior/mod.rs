@@ -1,5 +1,5 @@
-//! Behaviour learning in imagination (seed-code §6): truncated-normal actor, critic with a slow
-//! (hard-copied) target, imagination from every posterior state, λ-returns, dynamics backprop.
+//! Behaviour learning in imagination (reference notes §6): truncated-normal actor, critic with a
+//! slow (hard-copied) target, imagination from every posterior state, λ-returns, dynamics backprop.
 
 use candle_core::{Result, Tensor, D};
 use reverie_nn::dist::{unit_normal_log_prob, TruncNormal};
@@ -144,7 +144,7 @@ impl ActorSteps {
     }
 }
 
-/// λ-returns (seed-code §6.4): R_{H} = v_H; R_t = r_t + d·[(1−λ)·v_{t+1} + λ·R_{t+1}] for
+/// λ-returns (reference notes §6.4): R_{H} = v_H; R_t = r_t + d·[(1−λ)·v_{t+1} + λ·R_{t+1}] for
 /// t = H−1..0. `reward`, `value`: (H+1, N). Returns (H, N) for t = 0..H−1.
 pub fn lambda_return(
     reward: &Tensor,
@@ -287,8 +287,8 @@ fn value(critic: &Mlp, stoch: &Tensor, rest: &Tensor, context: &Option<Tensor>) 
 }
 
 /// Rolls the prior for `horizon` steps from `start` (detached) with actions sampled from the
-/// actor on stop-gradient features (seed-code §6.2). `wm` should be a frozen view: gradients then
-/// flow from the states through the dynamics into the actions and the actor only.
+/// actor on stop-gradient features (reference notes §6.2). `wm` should be a frozen view: gradients
+/// then flow from the states through the dynamics into the actions and the actor only.
 pub fn imagine(
     wm: &WorldModel,
     actor: &Actor,
@@ -372,7 +372,7 @@ pub fn reward_grad(reward: &Tensor, slow_value: &Tensor, cfg: &BehaviorConfig) -
     }
 }
 
-/// The actor and critic losses of seed-code §6.5 from an imagined rollout.
+/// The actor and critic losses of reference notes §6.5 from an imagined rollout.
 /// `reward` (H+1, N) already normalised; `slow_value` (H+1, N) from the slow critic.
 /// Returns (actor loss, critic loss on detached features, targets).
 pub fn ac_losses(

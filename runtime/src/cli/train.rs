@@ -113,7 +113,8 @@ fn domain_env(domain: &str) -> Result<&'static str> {
 }
 
 /// The reference's behaviour settings per explorer (reward-normaliser momentum, actor entropy
-/// scale; seed-code §1.5); a stranger's explorer gets the common exploration setting (0.95, 0).
+/// scale; reference notes §1.5); a stranger's explorer gets the common exploration setting
+/// (0.95, 0).
 fn explorer_behavior(explorer: &str) -> (f64, f64) {
     let short = explorer
         .rsplit(['.', '/'])
@@ -255,14 +256,14 @@ pub(super) fn finetune(cli: &Cli, f: &FinetuneArgs) -> Result<()> {
         planner: f.planner.clone().unwrap_or_default(),
         ..Default::default()
     });
-    // The reference's fine-tuning protocol (seed-code §1.4, §4.2): 100k frames, the actor
+    // The reference's fine-tuning protocol (reference notes §1.4, §4.2): 100k frames, the actor
     // collects the first 4k without updates, an update per 10 frames, 10 eval episodes every
     // 10k; reward head on the features' gradient (grad_heads [decoder, reward]), reward
     // normaliser off, entropy scale 1e-4.
     let t = &mut cfg.train;
     (t.num_train_frames, t.num_seed_frames, t.train_every_frames) = (100_000, 4000, 10);
     (t.eval_every_frames, t.num_eval_episodes) = (10_000, 10);
-    // Skill agents (DIAYN, APS; seed-code §8): the reward head on stopped features (their
+    // Skill agents (DIAYN, APS; reference notes §8): the reward head on stopped features (their
     // grad_heads stay [decoder], Q9), and APS's entropy scale stays 0 (Q8: the reference sets
     // `sf_actor_ent`, a key nothing reads).
     let b = &mut cfg.agent.behavior;
@@ -727,7 +728,7 @@ mod tests {
         assert!(apply_overrides(cfg, &["train.batch_size".into()]).is_err());
     }
 
-    /// `--set` fuzzed (issue 14 item 5): keys drawn from the preset's own (and broken ones),
+    /// `--set` fuzzed: keys drawn from the preset's own (and broken ones),
     /// values from the extremes (sizes 0, −1, 2⁶³−1, NaN, strings, arrays, tables, broken TOML);
     /// `apply_overrides`, `validate` and `domain` must return, never panic.
     #[test]

@@ -1,4 +1,4 @@
-//! World-model configuration with the reference defaults (seed-code §1.1, §1.2).
+//! World-model configuration with the reference defaults (reference notes §1.1, §1.2).
 
 use reverie_nn::AdamConfig;
 use serde::{Deserialize, Serialize};

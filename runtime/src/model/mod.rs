@@ -1,4 +1,4 @@
-//! The DreamerV2 world model (seed-code §5): CNN (or MLP) encoder, RSSM with a layer-norm GRU
+//! The DreamerV2 world model (reference notes §5): CNN (or MLP) encoder, RSSM with a layer-norm GRU
 //! and 32×32 straight-through discrete latents, transposed-conv (or MLP) decoder, reward head,
 //! and the KL-balanced loss with free nats on the batch mean.
 
@@ -234,7 +234,7 @@ pub struct WmMetrics {
     pub post_ent: f32,
 }
 
-/// KL balancing (balance 0.8, forward = False; seed-code §5.6) with free nats:
+/// KL balancing (balance 0.8, forward = False; reference notes §5.6) with free nats:
 /// `lhs = KL(post ‖ sg(prior))`, `rhs = KL(sg(post) ‖ prior)`, loss = (1−balance)·max(mean lhs,
 /// free) + balance·max(mean rhs, free) (on the batch means when `free_avg`, the reference's
 /// setting). Logits (..., groups, classes). Returns (loss, per-step lhs KL).
@@ -307,7 +307,7 @@ impl WorldModel {
         self.encoder.forward(&flat)?.reshape((b, t, self.embed_dim))
     }
 
-    /// The world-model loss of seed-code §5.6 and the outputs later stages use.
+    /// The world-model loss of reference notes §5.6 and the outputs later stages use.
     pub fn loss(
         &self,
         batch: &Batch,
@@ -334,7 +334,7 @@ impl WorldModel {
             .neg()?;
 
         // Reward head: stop-gradient features unless configured otherwise (pre-training uses
-        // grad_heads = [decoder], seed-code §5.5).
+        // grad_heads = [decoder], reference notes §5.5).
         let rfeat = if self.cfg.reward_grad {
             flat_feat.clone()
         } else {

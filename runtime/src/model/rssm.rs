@@ -1,4 +1,4 @@
-//! RSSM with a layer-norm GRU and discrete latents (seed-code §5.3).
+//! RSSM with a layer-norm GRU and discrete latents (reference notes §5.3).
 
 use candle_core::{Result, Tensor, D};
 use reverie_nn::dist::{onehot_sample, onehot_st};
@@ -188,7 +188,7 @@ impl Rssm {
         Ok(State { stoch, deter })
     }
 
-    /// Scans the posterior over T (seed-code §5.3 `observe`), from zeros. `embed` (B, T, E),
+    /// Scans the posterior over T (reference notes §5.3 `observe`), from zeros. `embed` (B, T, E),
     /// `action` (B, T, A) with a_t the action that led to o_t, `is_first` (B, T).
     ///
     /// Two exact rewrites of the reference for speed, with identical values: the prior head

@@ -1,4 +1,4 @@
-//! Disk-backed episode replay (seed-code §3) with bounded memory.
+//! Disk-backed episode replay (reference notes §3) with bounded memory.
 //!
 //! Every completed episode is written to its own file in the replay folder, atomically (temp
 //! file, fsync, rename, fsync of the folder), so a crash at any moment leaves only whole

@@ -125,8 +125,8 @@ impl Default for ExploreConfig {
     }
 }
 
-/// Fine-tuning on a task, from a pre-training snapshot or from scratch (seed-code §4.2, §9): no
-/// random seed phase (the actor collects the first `num_seed_frames`, without updates).
+/// Fine-tuning on a task, from a pre-training snapshot or from scratch (reference notes §4.2, §9):
+/// no random seed phase (the actor collects the first `num_seed_frames`, without updates).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct FinetuneConfig {

@@ -1,5 +1,5 @@
 //! The Dreamer learner: world model + actor-critic with their three optimisers, one update step
-//! (seed-code §15) and acting (seed-code §6.6).
+//! (reference notes §15) and acting (reference notes §6.6).
 
 use candle_core::{Device, Result, Tensor};
 use reverie_nn::kernels::act::{ActLatent, ActLayers, ActNet, ActorNet, EncoderLayers};
@@ -262,7 +262,7 @@ impl Dreamer {
         })
     }
 
-    /// One world-model update followed by one actor-critic update (seed-code §15, Dreamer on
+    /// One world-model update followed by one actor-critic update (reference notes §15, Dreamer on
     /// the task reward: reward_fn = reward head mean).
     pub fn update(&mut self, batch: &Batch, noise: &mut dyn Noise) -> Result<UpdateMetrics> {
         let mut m = UpdateMetrics::default();
@@ -342,7 +342,7 @@ impl Dreamer {
     }
 
     /// Imagination from `start` with the frozen world model, the reward head (normalised) and
-    /// the slow critic, then the actor and critic losses (seed-code §6.2-6.5). Updates the
+    /// the slow critic, then the actor and critic losses (reference notes §6.2-6.5). Updates the
     /// reward normaliser's magnitude.
     pub fn ac_losses(
         &mut self,
@@ -973,7 +973,7 @@ pub(super) mod tests {
                 .map(|v| v.elem_count())
                 .sum()
         };
-        // seed-code §5.9 (walker, A = 6).
+        // reference notes §5.9 (walker, A = 6).
         assert_eq!(count("encoder."), 1_551_312);
         assert_eq!(count("rssm."), 1_247_248);
         assert_eq!(count("decoder."), 9_886_611);

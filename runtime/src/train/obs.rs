@@ -9,7 +9,7 @@ use crate::plugin::EnvObs;
 use crate::replay::RawBatch;
 
 /// Converts an env observation to the model's input (1, ...): pixels HWC u8 → CHW in
-/// [−0.5, 0.5] (seed-code §5.1), or the state vector.
+/// [−0.5, 0.5] (reference notes §5.1), or the state vector.
 pub fn obs_tensor(obs: &EnvObs, space: &ObsSpace, dev: &Device) -> Result<Tensor> {
     Ok(match space {
         ObsSpace::Pixels {

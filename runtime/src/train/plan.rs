@@ -2,8 +2,8 @@
 //! `rv_model_t`): both calls start from the current posterior state and roll the prior with
 //! sampled latents, without gradients.
 //!
-//! * `evaluate` scores action sequences [n, H, A] as Dyna-MPC does (seed-code §10): reward-head
-//!   means r_0..r_H and slow-critic values v_0..v_H along the rollout, the λ-return (γ, λ of the
+//! * `evaluate` scores action sequences [n, H, A] as Dyna-MPC does (reference notes §10):
+//!   reward-head means r_0..r_H and slow-critic values v_0..v_H along the rollout, the λ-return (γ, λ of the
 //!   behaviour) bootstrapped from v_H, and R_1 returned (r_0, the start's, is dropped: every
 //!   action influences R_1). Without a value (`use_value` false, MPPI): Σ r_1..r_H.
 //! * `policy_rollout` rolls the actor for H steps (sampled or its mean) and returns its actions.

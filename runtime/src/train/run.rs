@@ -1,5 +1,5 @@
-//! The training loop, one for every phase (seed-code §4.1): seed frames of uniform actions, one
-//! update every `train_every_frames`, checkpoints with exact resume. The phase is data
+//! The training loop, one for every phase (reference notes §4.1): seed frames of uniform actions,
+//! one update every `train_every_frames`, checkpoints with exact resume. The phase is data
 //! ([`Phase`]): **supervised** training learns the env's reward and evaluates the actor mean
 //! every `eval_every_frames`; **pre-training** (a config with `[explore]`) never reads the env's
 //! reward, takes its rewards from an explorer plugin (`train::explore`), keeps snapshots at the
@@ -49,7 +49,7 @@ pub enum Phase {
     /// On the env's reward from a snapshot (or from scratch): the actor, copied or fresh, acts
     /// from the first frame; updates start after the seed frames (no random seed phase). A skill
     /// agent's snapshot (DIAYN, APS) brings its explorer, which gives random skills until it
-    /// chooses the task's (seed-code §8).
+    /// chooses the task's (reference notes §8).
     Finetune(Option<Box<ExplorerHost>>),
 }
 
@@ -94,7 +94,8 @@ pub struct TrainState {
     pub elapsed_secs: f64,
     pub last_return: Option<f64>,
     pub last_eval: Option<f64>,
-    /// The skill a fine-tuned skill agent chose for its task (seed-code §8); fixed once chosen.
+    /// The skill a fine-tuned skill agent chose for its task (reference notes §8); fixed once
+    /// chosen.
     #[serde(default)]
     pub skill: Option<Vec<f32>>,
 }
@@ -159,9 +160,9 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
 }
 
 /// Copies a snapshot's encoder, RSSM and decoder (and its actor, critics as `f` says) into a
-/// fine-tuning learner (seed-code §9), after checking that the snapshot fits: the same domain,
-/// observation and action size, and world-model shape. The reward head, optimisers and replay
-/// stay fresh.
+/// fine-tuning learner (reference notes §9), after checking that the snapshot fits: the same
+/// domain, observation and action size, and world-model shape. The reward head, optimisers and
+/// replay stay fresh.
 fn init_from_snapshot(
     agent: &mut Dreamer,
     cfg: &Config,
@@ -243,7 +244,7 @@ fn init_from_snapshot(
 }
 
 /// The explorer a skill agent's snapshot was pre-trained with (DIAYN, APS), restored from the
-/// snapshot: it samples skills during fine-tuning until it chooses the task's (seed-code §8).
+/// snapshot: it samples skills during fine-tuning until it chooses the task's (reference notes §8).
 fn skill_explorer(
     registry: &Registry,
     f: &super::config::FinetuneConfig,
@@ -292,7 +293,7 @@ fn skill_explorer(
 }
 
 /// A skill agent's reward once its skill is chosen: the reward head's, every imagination start
-/// conditioned on that skill (seed-code §8).
+/// conditioned on that skill (reference notes §8).
 struct ChosenSkill {
     head: reverie_nn::Mlp,
     skill: Tensor,
@@ -861,7 +862,7 @@ impl Trainer {
             && self.replay.can_sample(self.cfg.train.batch_length)
     }
 
-    /// Chooses a fine-tuned skill agent's skill (seed-code §8): replayed batches of at least
+    /// Chooses a fine-tuned skill agent's skill (reference notes §8): replayed batches of at least
     /// `finetune.skill_regress_states` states, their posterior features, rewards and the actor's
     /// log-likelihood of their actions under each unit skill, handed to the explorer.
     fn choose_skill(&mut self) -> Result<()> {

@@ -1,4 +1,4 @@
-//! The `aps` explorer: APS, active pre-training with successor features (seed-code §7.7).
+//! The `aps` explorer: APS, active pre-training with successor features (reference notes §7.7).
 //!
 //! Skills are continuous: `skill_dim` (5) values drawn from N(0, I) and L2-normalised by this
 //! plugin's own seeded RNG (`sample_context`). A feature network φ, `Linear(F → H) → ReLU →
@@ -233,7 +233,7 @@ impl Aps {
     }
 
     /// The task's skill from `n` replayed posterior features `[n, F]` and their rewards
-    /// (seed-code §8): the least-squares w of `reward (n×1) · w ≈ φ̂(feat) (n×K)`, which is
+    /// (reference notes §8): the least-squares w of `reward (n×1) · w ≈ φ̂(feat) (n×K)`, which is
     /// Σ r_i φ̂_i / Σ r_i², normalised, so Σ r_i φ̂_i / ‖Σ r_i φ̂_i‖ (φ̂ = φ/‖φ‖). `None` when that
     /// sum is zero (all rewards 0), where the reference's normalisation gives NaN.
     pub fn task_skill(

@@ -1,4 +1,4 @@
-//! The `apt` explorer: APT's particle-based entropy reward (seed-code §7.5, `utils.PBE`).
+//! The `apt` explorer: APT's particle-based entropy reward (reference notes §7.5, `utils.PBE`).
 //!
 //! No networks. On imagined sequences all N·T deterministic states `deter` (stop-grad) are taken
 //! as one set of points; for each point the k = 12 smallest Euclidean distances to all points —

@@ -1,4 +1,4 @@
-//! The `diayn` explorer: DIAYN, "Diversity is all you need" (seed-code §7.6).
+//! The `diayn` explorer: DIAYN, "Diversity is all you need" (reference notes §7.6).
 //!
 //! Skills are one-hot vectors of `skill_dim` (50) values; the host conditions its policy on one
 //! (`context_dim` / `sample_context`, a uniformly random one-hot from this plugin's own seeded
@@ -221,7 +221,7 @@ pub fn skills(context: &Seq<'_>) -> PluginResult<Vec<usize>> {
         .collect()
 }
 
-/// The task's skill from `N` replayed steps (seed-code §8): their rewards `[N]` and the
+/// The task's skill from `N` replayed steps (reference notes §8): their rewards `[N]` and the
 /// log-likelihoods `[N, K]` of their actions under each skill. The reference scores skill z by
 /// `(Σ_t r (B×1) × Σ_t log π(a_t | feat_t, z) (B,)).mean()`, a product that broadcasts to B×B
 /// (quirk Q7), so score(z) = mean return · mean log-likelihood; over flattened steps that is

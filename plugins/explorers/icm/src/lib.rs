@@ -1,4 +1,4 @@
-//! The `icm` explorer: the forward model of the Intrinsic Curiosity Module (seed-code §7.1).
+//! The `icm` explorer: the forward model of the Intrinsic Curiosity Module (reference notes §7.1).
 //!
 //! A forward net `f(e_t, a_{t+1}) → e_{t+1}` over the world model's encoder embeddings,
 //! `Linear(E + A → H) → ReLU → Linear(H → E)` with orthogonal weights (gain 1) and zero biases (the

@@ -1,4 +1,4 @@
-//! The `lbs` explorer: Latent Bayesian Surprise (seed-code §7.4).
+//! The `lbs` explorer: Latent Bayesian Surprise (reference notes §7.4).
 //!
 //! An MLP with the reward head's shape (default 4 × 400 ELU, then Linear → 1, PyTorch's default
 //! init) learns to predict the world model's per-step KL(post ‖ sg(prior)) from the posterior

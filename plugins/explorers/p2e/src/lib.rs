@@ -1,4 +1,4 @@
-//! The `p2e` explorer: Plan2Explore (seed-code §7.3).
+//! The `p2e` explorer: Plan2Explore (reference notes §7.3).
 //!
 //! An ensemble of K (5) one-step predictors `f_k(feat_t, a_{t+1}) → embed_{t+1}`, each
 //! `Linear(F + A → H) → ReLU → Linear(H → E)` with PyTorch's default init, is trained after the

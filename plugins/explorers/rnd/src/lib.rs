@@ -1,4 +1,4 @@
-//! The `rnd` explorer: Random Network Distillation (seed-code §7.2).
+//! The `rnd` explorer: Random Network Distillation (reference notes §7.2).
 //!
 //! Two networks of the same architecture, a copy of the world model's encoder (a CNN on frames or an
 //! ELU MLP on state vectors) followed by `Linear(E → 1536) → ReLU → Linear(1536 → 1536) → ReLU →

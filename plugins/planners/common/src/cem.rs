@@ -1,4 +1,4 @@
-//! The sampling-MPC core of seed-code §10 (`DreamerAgent.plan`), shared by dyna-mpc and mppi.
+//! The sampling-MPC core of reference notes §10 (`DreamerAgent.plan`), shared by dyna-mpc and mppi.
 //!
 //! One `plan` call, with `H` the horizon, `A` the action size, `S` Gaussian samples, `P` policy
 //! trajectories, `N = S + P` candidates and `K` elites; every sequence is `[H, A]` row-major and
@@ -447,7 +447,7 @@ impl Cem {
             }
         }
         // The ABI demands actions within the bounds. The reference adds the training noise after
-        // selection and does not clip (seed-code Q11: the unclipped action goes to the replay and
+        // selection and does not clip (quirk Q11: the unclipped action goes to the replay and
         // the RSSM, MuJoCo clamps); here the returned action is clamped, so the host stores the
         // clamped one. Without noise the chosen elite is already in bounds (Gaussian samples are
         // clamped; policy actions are the host's, clamped too in case its policy strays).

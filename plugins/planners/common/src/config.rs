@@ -4,7 +4,7 @@
 use reverie_sdk::{PluginError, PluginResult};
 use serde::Deserialize;
 
-/// The sampling planner's settings (seed-code §10 names in parentheses).
+/// The sampling planner's settings (reference notes §10 names in parentheses).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CemConfig {
     /// Refinement iterations per `plan` call (`iterations`).
@@ -31,7 +31,7 @@ pub struct CemConfig {
 }
 
 impl CemConfig {
-    /// Dyna-MPC's reference settings (seed-code §10).
+    /// Dyna-MPC's reference settings (reference notes §10).
     pub const DYNA_MPC: CemConfig = CemConfig {
         iterations: 12,
         samples: 512,
@@ -45,7 +45,7 @@ impl CemConfig {
         horizon: 5,
     };
 
-    /// MPPI for the zero-shot analysis (issue 10): 1000 samples, 100 elites, horizon 15, no
+    /// MPPI for the zero-shot planning analysis: 1000 samples, 100 elites, horizon 15, no
     /// policy proposals; the rest as Dyna-MPC.
     pub const MPPI: CemConfig = CemConfig {
         samples: 1000,

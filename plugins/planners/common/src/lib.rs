@@ -1,4 +1,4 @@
-//! The shared core of reverie's sampling MPC planners (see README.md): the seed-code §10
+//! The shared core of reverie's sampling MPC planners (see README.md): the reference notes §10
 //! iteration ([`Cem`]), its TOML config ([`CemConfig`]), the planner's seeded RNG ([`Rng`]) and
 //! state blob, and a harness that drives a planner plugin through its C vtable with a quadratic
 //! toy model ([`testing`]). An `rlib` only: each plugin crate carries its own descriptor.

@@ -1,8 +1,8 @@
-//! The `dyna-mpc` planner: the reference's Dyna-MPC (seed-code §10, `DreamerAgent.plan`). Each
-//! `plan` call draws 25 trajectories from the host policy, refines a Gaussian over 5-step action
-//! sequences for 12 iterations with 512 samples and 64 softmax-weighted elites, scoring every
-//! candidate with the host's `evaluate` (for Dyna-MPC the host returns the λ-return R₁ with the
-//! slow critic), and returns the first action of one elite drawn from the weights. The mean is
+//! The `dyna-mpc` planner: the reference's Dyna-MPC (reference notes §10, `DreamerAgent.plan`).
+//! Each `plan` call draws 25 trajectories from the host policy, refines a Gaussian over 5-step
+//! action sequences for 12 iterations with 512 samples and 64 softmax-weighted elites, scoring
+//! every candidate with the host's `evaluate` (for Dyna-MPC the host returns the λ-return R₁ with
+//! the slow critic), and returns the first action of one elite drawn from the weights. The mean is
 //! kept, shifted one step, as the next call's warm start until `reset`. The iteration lives in
 //! `reverie-planner-common` (shared with `mppi`); see README.md for the keys and the quirks.
 
@@ -22,7 +22,8 @@ impl Planner for DynaMpc {
         id: c"org.reverie.planner.dyna_mpc",
         version: c"0.1.0",
         name: c"dyna-mpc",
-        description: c"Dyna-MPC (seed-code 10): CEM/MPPI over the host model with actor proposals and a shifted warm start",
+        description:
+            c"Dyna-MPC: CEM/MPPI over the host model with actor proposals and a shifted warm start",
         inputs: &[],
         extra_flags: 0,
     };

@@ -1,4 +1,4 @@
-//! Dyna-MPC against the PyTorch twin of seed-code §10 (scripts/planner_fixtures.py): the same
+//! Dyna-MPC against the PyTorch twin of reference notes §10 (scripts/planner_fixtures.py): the same
 //! random numbers replayed through the core's `Noise` hook, a quadratic toy return, three calls
 //! (cold eval, warm explore, cold eval after reset). Every iteration's elite set, the drawn elite,
 //! the action and the final mean and std must equal the twin's.

@@ -1,4 +1,4 @@
-//! The `mppi` planner: pure sampling MPC for the zero-shot analysis (issue 10). The same iteration
+//! The `mppi` planner: pure sampling MPC for the zero-shot planning analysis. The same iteration
 //! as `dyna-mpc` (reverie-planner-common) with 1000 samples, 100 elites, horizon 15 and no policy
 //! proposals (the host policy is never called); the host's `evaluate` scores a sequence with the
 //! reward head alone (no value). Warm start, elite draw and exploration noise as in Dyna-MPC; see

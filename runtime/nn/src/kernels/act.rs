@@ -1,4 +1,4 @@
-//! The acting step without autograd (issue 5, item 3): one observation in, one action out.
+//! The acting step without autograd: one observation in, one action out.
 //!
 //! [`ActNet::step`] is the candle acting path (`Dreamer::act`: encoder, `Rssm::obs_step`, actor)
 //! on host buffers allocated at construction: the encoder (MLP, or the conv stack through the

@@ -1,10 +1,10 @@
-//! The world model as a planner plugin uses it, without autograd (issue 10): the host side of
+//! The world model as a planner plugin uses it, without autograd: the host side of
 //! the planner ABI's `rv_model_t` on buffers that grow to the largest call and are reused.
 //!
 //! Both calls start every rollout from one posterior state (deter and the stoch's class
 //! indices) and roll the RSSM prior with sampled latents, kept as indices (see [`super::plan`]):
 //!
-//! * [`ImagineNet::evaluate`] scores action sequences `[n, H, A]` as Dyna-MPC does (seed-code
+//! * [`ImagineNet::evaluate`] scores action sequences `[n, H, A]` as Dyna-MPC does (reference notes
 //!   §10): the λ-return R₁ of reward-head means and slow-critic values, bootstrapped from v_H
 //!   (R_H = v_H, R_t = r_t + γ((1 − λ)·v_{t+1} + λ·R_{t+1})); only r_1..r_{H−1} and v_2..v_H enter
 //!   R₁, so only those are computed. Without a value (MPPI): Σ r_1..r_H.

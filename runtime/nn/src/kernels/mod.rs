@@ -1,4 +1,4 @@
-//! Fast CPU kernels as candle custom ops (issue 5).
+//! Fast CPU kernels as candle custom ops.
 //!
 //! Stock candle 0.11 runs `conv_transpose2d` (and with it every conv input gradient) as a
 //! direct loop, computes gradients for inputs that need none, and runs elementwise ops as

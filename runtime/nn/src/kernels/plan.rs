@@ -1,4 +1,4 @@
-//! An inference path with no autograd for Dyna-MPC-shaped planning (issue 5, item 4).
+//! An inference path with no autograd for Dyna-MPC-shaped planning.
 //!
 //! Its building blocks ([`Dense`], [`DeterNet`], [`ImagNet::prior_step`], [`MlpNet`]) are what
 //! the acting engine ([`super::act`]) and the planner plugins' model calls
