@@ -2,7 +2,7 @@
 """Write URLB's Jaco reach scene as one static MJCF (plus its meshes), for the dmc env plugin.
 
 URLB's `custom_dmc_tasks/jaco.py` is dm_control's `manipulation/reach.py` with the target's bounding
-box shrunk to a point per task (urlb-tasks.md section 5). This script composes the same scene from
+box shrunk to a point per task (docs/task-notes.md section 5). This script composes the same scene from
 dm_control 1.0.50's own entities (Standard arena, Jaco arm with the pinch-site hand attached at
 ARM_OFFSET, a Duplo brick on a free joint with its invisible target site, the `front_close`
 camera), resets it once (so the Duplo's stud radius holds its sampled value, 0.004647, not the XML's

@@ -6,9 +6,9 @@ semantics for actions: agent actions in [-1, 1] (float32), rescaled by dm_contro
 `action_scale.Wrapper` onto a float32 action spec (URLB's ActionDTypeWrapper), cast to float64.
 Action repeat sums rewards. walker_flip, quadruped_stand and quadruped_jump are URLB tasks that are
 not in dm_control; they are rebuilt here from dm_control's task classes with URLB's reward formulas
-(see shared reference urlb-tasks.md sections 3.4 and 4.5).
+(docs/task-notes.md sections 3.4 and 4.5).
 
-The four jaco_reach_* tasks are URLB's Jaco reach (urlb-tasks.md section 5), built by
+The four jaco_reach_* tasks are URLB's Jaco reach (docs/task-notes.md section 5), built by
 scripts/export_jaco.py's `make_env` (a composer environment) in "states" mode (PERFECT_FEATURES,
 55 floats) with URLB's wrapper stack: ActionDType(float32) -> ActionRepeat(2) -> FlattenJaco
 (every non-pixel observation `.ravel()`ed and concatenated in the OrderedDict's order, float32)

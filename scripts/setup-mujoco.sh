@@ -115,7 +115,7 @@ fi
 
 # --- 4. The Jaco scene (after the Mesa packages: dm_control loads its GL backend) ----------------
 # dm_control composes it in Python (arena + arm + hand + brick, names prefixed per entity), so it
-# is built once with dm_control itself and exported; the plugin loads the XML (urlb-tasks.md §5.8).
+# is built once with dm_control itself and exported; the plugin loads the XML (docs/task-notes.md §5.8).
 venv=.venv-dmc
 if [ -f assets/dmc/jaco/jaco_reach.xml ]; then
   echo "setup-mujoco: Jaco scene already present"

@@ -1,7 +1,7 @@
 //! Copies libmujoco.so.3.17.0 into OUT_DIR so that cargo puts it on the library path of
 //! `cargo run`/`cargo test`/doctests (cargo only forwards link-search folders inside target/).
 //! The library itself comes from `scripts/setup-mujoco.sh`; MUJOCO_DYNAMIC_LINK_DIR is set in
-//! `.cargo/config.toml`. See shared reference mujoco.md §1.3 and §7.3.
+//! `.cargo/config.toml`. Why all three pieces are needed: MuJoCo notes §1.3 (docs/mujoco-notes.md).
 use std::path::PathBuf;
 
 fn main() {

@@ -17,7 +17,7 @@ pub enum RenderMode {
     /// DMC's own visual settings: frames equal dm_control's.
     #[default]
     Default,
-    /// mujoco.md §3.5's knobs (no shadows, no reflections, no MSAA, small offscreen buffer):
+    /// The fast knobs of MuJoCo notes §3.5 (no shadows, no reflections, no MSAA, small offscreen buffer):
     /// about 10× faster on llvmpipe, but frames differ from dm_control's (BENCHMARKS.md).
     Fast,
 }

@@ -1,4 +1,4 @@
-//! Jaco reach (urlb-tasks.md §5) on the static scene `jaco/jaco_reach.xml` that
+//! Jaco reach (task notes §5) on the static scene `jaco/jaco_reach.xml` that
 //! `scripts/export_jaco.py` writes from dm_control 1.0.50: where its read-outs live, the
 //! 55-float observation, and the episode start that dm_control's composer runs in Python — the
 //! finger grasp, the tool-centre-point inverse kinematics with collision rejection, and the

@@ -3,7 +3,7 @@
 //! The twelve URLB tasks (`walker_{stand,walk,run,flip}`, `quadruped_{stand,walk,run,jump}`,
 //! `jaco_reach_{top_left,top_right,bottom_left,bottom_right}`) on MuJoCo 3.17.0 through
 //! mujoco-rs, as a reverie env plugin.
-//! Semantics follow dm_control 1.0.50 + URLB (shared reference `urlb-tasks.md`): legacy stepping,
+//! Semantics follow dm_control 1.0.50 + URLB (docs/task-notes.md): legacy stepping,
 //! resets with actuation disabled, quadruped `make_model` edits and height search, URLB's action
 //! rescaling, `rewards.tolerance`, action repeat summing rewards, 1000 control steps per episode
 //! (Jaco 250) with no terminal states, pixels from MuJoCo's own renderer (headless EGL); Jaco's

@@ -1,7 +1,7 @@
 //! MuJoCo side of the tasks: loading the DMC models (with quadruped's `make_model` edits, and
 //! the exported Jaco scene), dm_control's legacy stepping, resets with actuation disabled, the
-//! seeded initial states, and the observation/reward read-outs (urlb-tasks.md §1–§5, mujoco.md
-//! §2). Jaco's own logic is in [`crate::jaco`].
+//! seeded initial states, and the observation/reward read-outs (task notes §1–§5, MuJoCo
+//! notes §2). Jaco's own logic is in [`crate::jaco`].
 
 use std::path::Path;
 
@@ -42,7 +42,7 @@ enum Layout {
 /// Options that change the compiled model for rendering (never the physics).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RenderKnobs {
-    /// mujoco.md §3.5's "fast knobs": no shadow map, no MSAA, no reflections (plus the
+    /// The "fast knobs" of MuJoCo notes §3.5: no shadow map, no MSAA, no reflections (plus the
     /// image-sized offscreen buffer every mode gets). Frames then differ from dm_control's.
     pub fast: bool,
     /// The image size; the offscreen buffer is set to it (0 when pixels are off).
@@ -516,8 +516,8 @@ pub(crate) fn forward_without_actuation(data: &mut MjData<Box<MjModel>>) {
 
 /// Visual-only model edits. The offscreen buffer is always made the image size: DMC's 640×480
 /// default only costs a larger clear and MSAA resolve per frame, and frames stay byte-identical
-/// to dm_control's (tests/parity.rs). `fast` adds mujoco.md §3.5's other knobs, which do change
-/// the pixels: no shadow map, no MSAA, no reflections.
+/// to dm_control's (tests/parity.rs). `fast` adds the other fast knobs (MuJoCo notes §3.5), which
+/// change the pixels: no shadow map, no MSAA, no reflections.
 pub fn apply_render_knobs(model: &mut MjModel, knobs: RenderKnobs) {
     let vis = model.vis_mut();
     vis.global.offwidth = knobs.width.max(1) as i32;

@@ -3,7 +3,7 @@
 //!
 //! Written from the published MT19937 algorithm (Matsumoto & Nishimura, `init_genrand` seeding),
 //! NumPy's `random_sample` (53-bit `genrand_res53`), `uniform(low, high) = low + (high-low)*u` and
-//! the legacy polar Box–Muller `gauss` with its cached second value (urlb-tasks.md §1.5).
+//! the legacy polar Box–Muller `gauss` with its cached second value (task notes §1.5).
 
 const N: usize = 624;
 const M: usize = 397;

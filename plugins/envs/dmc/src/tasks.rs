@@ -1,4 +1,5 @@
-//! The twelve URLB tasks: names, domains, timing and reward formulas (urlb-tasks.md §3–§5).
+//! The twelve URLB tasks: names, domains, timing and reward formulas (task notes
+//! §3–§5, docs/task-notes.md).
 //! Rewards are pure functions of a few physics read-outs, so they test without MuJoCo.
 
 use crate::tolerance::{tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
@@ -47,7 +48,7 @@ impl Domain {
     /// Control steps per episode: time limit / control timestep (25 s / 0.025, 20 s / 0.02,
     /// 10 s / 0.04). Jaco's composer env ends when the time reaches 10 s, which the float sum of
     /// 0.002-s substeps does at step 250, since dm_control resets the clock after the brick settles
-    /// (urlb-tasks.md §5.7; the 2021 code kept the settle time and ran 249).
+    /// (task notes §5.7; the 2021 code kept the settle time and ran 249).
     pub fn step_limit(self) -> usize {
         match self {
             Domain::Walker | Domain::Quadruped => 1000,
@@ -315,7 +316,7 @@ mod tests {
     fn jaco_reward_values() {
         assert_eq!(jaco_reward(0.0), 1.0);
         assert_eq!(jaco_reward(0.05), 1.0);
-        // urlb-tasks.md §10: 0.1 at distance 0.10.
+        // task notes §9: 0.1 at distance 0.10.
         assert!((jaco_reward(0.10) - 0.1).abs() < 1e-15);
         assert!(jaco_reward(0.2) < 1e-8);
         assert_eq!(
@@ -340,7 +341,7 @@ mod tests {
         ] {
             assert_eq!(walker_reward(t, &upright_standing), 1.0, "{t:?}");
         }
-        // h = 0.9: standing = 0.5623413251903492 (urlb-tasks.md §10); upright 0 -> 0.5.
+        // h = 0.9: standing = 0.5623413251903492 (task notes §9); upright 0 -> 0.5.
         let r = WalkerReadout {
             torso_height: 0.9,
             torso_upright: 0.0,
@@ -380,7 +381,7 @@ mod tests {
         // Standing still scores move = 0.5.
         assert_eq!(quadruped_reward(Task::QuadrupedWalk, &r), 0.25);
         assert_eq!(quadruped_reward(Task::QuadrupedRun, &r), 0.25);
-        // jump term at com_z = 0.3 is 0.65 (urlb-tasks.md §10).
+        // jump term at com_z = 0.3 is 0.65 (task notes §9).
         let j = quadruped_reward(Task::QuadrupedJump, &r);
         assert!((j - 0.5 * 0.65).abs() < 1e-15, "{j}");
         let fast = QuadrupedReadout {

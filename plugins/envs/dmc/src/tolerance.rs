@@ -1,5 +1,5 @@
 //! `dm_control.utils.rewards.tolerance`, with every sigmoid, written from the formulas in the
-//! shared reference `urlb-tasks.md` §2. The arithmetic follows dm_control's order of operations
+//! task notes §2 (docs/task-notes.md). The arithmetic follows dm_control's order of operations
 //! so that rewards match dm_control's to the last bit where libm agrees.
 
 use std::f64::consts::PI;
@@ -156,7 +156,7 @@ mod tests {
         tolerance(x, (0.0, 0.0), 1.0, Sigmoid::parse(kind).unwrap(), v).unwrap()
     }
 
-    /// The golden table of urlb-tasks.md §10 (bounds (0, 0), margin 1, v = 0.1), to the 11-12
+    /// The golden table of task notes §9 (bounds (0, 0), margin 1, v = 0.1), to the 11-12
     /// significant digits it is printed with.
     #[test]
     fn golden_table_v01() {
@@ -277,7 +277,7 @@ mod tests {
         }
     }
 
-    /// The task spot checks of urlb-tasks.md §10.
+    /// The task spot checks of task notes §9.
     #[test]
     fn task_spot_checks() {
         let inf = f64::INFINITY;
