@@ -2,7 +2,9 @@
 """Interleaved side-by-side timing of reverie's kernels against PyTorch.
 
 For each round, thread count and workload it runs, one after another: the PyTorch reference
-(`../shared/bench/torch_reference.py`, or $TORCH_REFERENCE), the candle reference ops
+(`torch_reference.py`, the eager-PyTorch twin of workloads W1-W4 defined in BENCHMARKS.md; it is not
+part of this repository and is looked for at ../shared/bench/ beside the checkout, or at
+$TORCH_REFERENCE), the candle reference ops
 (`kernels --mode ref`) and reverie's kernels (`kernels --mode fast`), then prints the median of the
 per-run medians as a Markdown table (torch ms, candle ms, reverie ms, ratios) plus every raw
 JSON line to stderr. reverie runs each workload on a worker of rayon's pool, as training does; the
@@ -36,7 +38,8 @@ WORKLOADS = {
     "w2": (["w2", "--reps", "10", "--warmup", "2"], ["w2", "--reps", "10", "--warmup", "2"]),
     "w3": (["w3", "--reps", "3", "--warmup", "1"], ["w3", "--reps", "3", "--warmup", "1"]),
     "w4": (["w4", "--reps", "5", "--warmup", "1"], ["w4", "--reps", "5", "--warmup", "1"]),
-    # The issue's reference shapes: W1 at batch 800, Dyna-MPC at 537 candidates.
+    # The larger shapes: W1 at batch 800 (16 x 50 frames, as the candle survey ran it), Dyna-MPC at the
+    # reference implementation's 537 candidates (512 samples + 25 actor sequences, reference notes §10).
     "w1b800": (["w1", "--batch", "800", "--reps", "3", "--warmup", "1", "--skip_fwdbwd", "1"],
                ["w1", "--batch", "800", "--reps", "3", "--warmup", "1"]),
     "w4c537": (["w4", "--cands", "537", "--reps", "5", "--warmup", "1"],

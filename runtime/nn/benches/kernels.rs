@@ -1,6 +1,7 @@
-//! Workloads W1–W4 of reference/candle.md §2 (the shapes of `shared/bench/torch_reference.py`)
-//! written with reverie-nn's layers, timed with the kernels on (`--mode fast`) or with candle's
-//! reference ops (`--mode ref`, i.e. `kernels::set_enabled(false)`), plus a GEMM peak probe.
+//! Workloads W1–W4 (defined in BENCHMARKS.md, "Workloads W1–W4"; the shapes of their PyTorch
+//! twin, `torch_reference.py`) written with reverie-nn's layers, timed with the kernels on
+//! (`--mode fast`) or with candle's reference ops (`--mode ref`, i.e.
+//! `kernels::set_enabled(false)`), plus a GEMM peak probe.
 //!
 //!     cargo bench -p reverie-nn --bench kernels -- <w1|w1layers|w2|w3|w4|peak|convgemm> [--mode fast|ref]
 //!         [--reps N] [--warmup N] [--batch N] [--depth 48] [--cands 512] ...

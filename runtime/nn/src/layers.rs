@@ -30,7 +30,7 @@ pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
 }
 
 /// Differentiable log-softmax over the last dimension (candle's fused `softmax_last_dim` has
-/// no backward; reference/candle.md §7).
+/// no backward: its gradient is silently absent).
 pub fn log_softmax(x: &Tensor) -> Result<Tensor> {
     let m = x.max_keepdim(D::Minus1)?.detach();
     let y = x.broadcast_sub(&m)?;
@@ -52,7 +52,8 @@ fn operand(prec: Precision, t: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// `x @ w + b` with `w` stored (in, out) — no transposed view in the graph (candle.md §6.4),
+/// `x @ w + b` with `w` stored (in, out) — no transposed view in the graph (candle's `x·wᵀ` view
+/// costs a zero-filled weight-sized gradient and a strided add per call in a recurrent loop),
 /// the product at `prec`. Accepts any rank >= 2; leading dimensions are flattened.
 pub fn linear(prec: Precision, x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     rowwise(x, |x| {

@@ -4,7 +4,7 @@
 //! trainable mode it creates missing variables with the requested initialiser and hands out
 //! the tracked tensor; in frozen mode it hands out `as_detached_tensor()` views, which share
 //! storage with the variable (optimiser updates stay visible) but record no graph and get no
-//! gradient, while gradients still flow *through* them to tracked inputs (reference/candle.md §9.2).
+//! gradient, while gradients still flow *through* them to tracked inputs.
 
 use std::collections::HashMap;
 

@@ -1,6 +1,7 @@
 //! A small seeded RNG (xoshiro256**), because candle's CPU RNG cannot be seeded
-//! (reference/candle.md §7). Every random draw in reverie goes through this type, so a run is
-//! reproducible from its seed and the state can be saved in a checkpoint for exact resume.
+//! (`Device::Cpu.set_seed` returns an error in candle 0.11). Every random draw in reverie goes
+//! through this type, so a run is reproducible from its seed and the state can be saved in a
+//! checkpoint for exact resume.
 
 use candle_core::{Device, Result, Shape, Tensor};
 

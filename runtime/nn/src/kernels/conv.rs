@@ -12,7 +12,7 @@
 //!
 //! Backward: the weight and bias gradients always; the input gradient only when the input
 //! tracks a graph (`Tensor::track_op`), so the encoder's first conv does not compute an image
-//! gradient (reference/candle.md §6.1).
+//! gradient (candle's own backward computes one for every input, this one included).
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;

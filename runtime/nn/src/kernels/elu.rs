@@ -1,7 +1,7 @@
 //! ELU(α = 1) and fused bias + ELU, forward and backward in one pass each.
 //!
 //! candle's ELU is a branchy scalar closure calling libm `exp` (4–8× slower than torch), and its
-//! backward builds the derivative from masks in ~8 full passes (reference/candle.md §6.5). Here
+//! backward builds the derivative from masks in ~8 full passes. Here
 //! the forward is one branch-free loop with a polynomial `exp` that the compiler vectorises
 //! (AVX-512 or AVX2 picked at run time), and the backward reads only the output:
 //! ELU'(x) = 1 where y > 0, y + 1 elsewhere.

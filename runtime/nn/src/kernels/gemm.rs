@@ -81,7 +81,7 @@ fn rounded<R>(slot: usize, m: Mat<'_>, rows: usize, cols: usize, f: impl FnOnce(
 }
 
 /// `dst (m×n) = [dst +] a (m×k) · b (k×n)`, single-threaded (callers parallelise over batch
-/// chunks: on two vCPUs, two nested pools only fight; reference/candle.md §6.2).
+/// chunks: on two vCPUs, two nested pools only fight).
 /// `dst` is row-major with leading dimension `ld`.
 #[allow(clippy::too_many_arguments)]
 pub fn sgemm(

@@ -2,8 +2,8 @@
 //!
 //! Stock candle 0.11 runs `conv_transpose2d` (and with it every conv input gradient) as a
 //! direct loop, computes gradients for inputs that need none, and runs elementwise ops as
-//! scalar closures (reference/candle.md §6). The ops here replace the hot ones behind the small
-//! functions of [`crate::layers`]:
+//! scalar closures with one allocation each (BENCHMARKS.md, "Workloads W1–W4"). The ops here
+//! replace the hot ones behind the small functions of [`crate::layers`]:
 //!
 //! - [`conv::conv2d`], [`conv::conv_transpose2d`]: im2col / col2im + GEMM (the `gemm` crate
 //!   with AVX-512 microkernels), bias fused, no input gradient for untracked inputs;

@@ -2,8 +2,8 @@
 //!
 //! Its building blocks ([`Dense`], [`DeterNet`], [`ImagNet::prior_step`], [`MlpNet`]) are what
 //! the acting engine ([`super::act`]) and the planner plugins' model calls
-//! ([`super::imagine`]) run on. [`Planner`] is the W4 workload of
-//! `../shared/bench/torch_reference.py` on them, the loop that benchmark times against its
+//! ([`super::imagine`]) run on. [`Planner`] is the W4 workload (BENCHMARKS.md,
+//! "Workloads W1–W4") on them, the loop that benchmark times against its
 //! PyTorch twin (`cargo bench -p reverie-nn --bench kernels -- w4`); the plugins plan with
 //! their own CEM core instead.
 //!
@@ -659,7 +659,7 @@ impl SplitRows for HeadRows<'_> {
     }
 }
 
-/// MPPI settings (reference/candle.md §2 W4; the Dyna-MPC planner's defaults).
+/// MPPI settings (workload W4 of BENCHMARKS.md; the Dyna-MPC planner's defaults).
 #[derive(Clone, Debug)]
 pub struct PlanConfig {
     pub candidates: usize,
