@@ -1,7 +1,7 @@
 //! The C ABI, version 1: every type that crosses a plugin boundary.
 //!
 //! `sdk/include/reverie.h` is generated from this file by cbindgen and must not be edited by hand.
-//! Rules (DESIGN.md §3): only C types cross; every struct and vtable begins with `struct_size`;
+//! Rules (ARCHITECTURE.md §2): only C types cross; every struct and vtable begins with `struct_size`;
 //! fields are only appended; every function pointer is nullable (`Option`) so that a C plugin
 //! that leaves one NULL is detected by the host instead of being undefined behaviour.
 #![allow(non_camel_case_types)]
