@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use candle_core::Device;
 use reverie_nn::kernels::act::ActorNet;
-use reverie_nn::kernels::imagine::ImagineNet;
+use reverie_nn::kernels::imagine::{ImagineNet, Score};
 use reverie_nn::kernels::plan::{ImagNet, MlpNet};
 use reverie_nn::{Linear, LnGru, Mlp, ParamStore, Rng, Vb};
 
@@ -73,8 +73,13 @@ fn model_calls_do_not_allocate_once_grown() {
             let mut call = |rng: &mut Rng, net: &mut ImagineNet| {
                 net.policy_rollout((&deter, &idx), 25, h, true, rng, &mut rolled)
                     .unwrap();
-                for value in [Some((0.99, 0.95)), None] {
-                    net.evaluate((&deter, &idx), &actions, n, h, value, rng, &mut returns)
+                for value in [true, false] {
+                    let score = Score {
+                        gamma: 0.99,
+                        lambda: 0.95,
+                        value,
+                    };
+                    net.evaluate((&deter, &idx), &actions, n, h, score, rng, &mut returns)
                         .unwrap();
                 }
             };

@@ -142,7 +142,8 @@ pub struct FinetuneConfig {
     /// Config TOML handed to the planner.
     pub planner_config: String,
     /// The planner's `evaluate` bootstraps with the slow critic (the reference's `use_value`);
-    /// false scores by the reward head alone (MPPI's zero-shot setting).
+    /// false scores by the reward head alone, the same λ-return with every value zero (MPPI's
+    /// zero-shot setting; the reference's `use_value = false`).
     pub planner_value: bool,
     /// Frames before the planner takes over from the actor (the reference: 5k, "to bootstrap
     /// the reward predictor").

@@ -5,7 +5,8 @@
 //! * `evaluate` scores action sequences [n, H, A] as Dyna-MPC does (reference notes §10):
 //!   reward-head means r_0..r_H and slow-critic values v_0..v_H along the rollout, the λ-return (γ, λ of the
 //!   behaviour) bootstrapped from v_H, and R_1 returned (r_0, the start's, is dropped: every
-//!   action influences R_1). Without a value (`use_value` false, MPPI): Σ r_1..r_H.
+//!   action influences R_1). Without a value (`use_value` false, MPPI) the same λ-return with
+//!   every value zero, as the reference's `use_value = false`: Σ_{t=1}^{H−1} (γλ)^{t−1}·r_t.
 //! * `policy_rollout` rolls the actor for H steps (sampled or its mean) and returns its actions.
 //!
 //! Two implementations: [`KernelModel`] on the host kernels (`reverie_nn::kernels::imagine`,
@@ -18,7 +19,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use candle_core::{Tensor, D};
 use reverie_nn::kernels::act::ActLatent;
-use reverie_nn::kernels::imagine::ImagineNet;
+use reverie_nn::kernels::imagine::{ImagineNet, Score};
 use reverie_nn::kernels::with_f32;
 use reverie_nn::Rng;
 
@@ -92,12 +93,16 @@ pub fn plan_step_host(
     let started = Instant::now();
     agent.observe_host(obs, first, s, rng)?;
     let b = &agent.cfg.behavior;
-    let value = use_value.then_some((b.discount as f32, b.discount_lambda as f32));
+    let score = Score {
+        gamma: b.discount as f32,
+        lambda: b.discount_lambda as f32,
+        value: use_value,
+    };
     let mut model = KernelModel {
         net: agent.imagine_net()?,
         start: s,
         noise: rng,
-        value,
+        score,
     };
     let left = budget.map(|b| b.saturating_sub(started.elapsed()));
     planner.plan(&mut model, explore, left, action)?;
@@ -110,8 +115,8 @@ pub struct KernelModel<'a> {
     pub net: &'a mut ImagineNet,
     pub start: &'a ActLatent,
     pub noise: &'a mut Rng,
-    /// (γ, λ) when the slow critic bootstraps `evaluate`.
-    pub value: Option<(f32, f32)>,
+    /// How `evaluate` scores: the λ-return's (γ, λ), and whether the slow critic bootstraps it.
+    pub score: Score,
 }
 
 impl PlanningModel for KernelModel<'_> {
@@ -128,7 +133,7 @@ impl PlanningModel for KernelModel<'_> {
     ) -> Result<(), String> {
         let start = (&self.start.deter[..], &self.start.stoch[..]);
         self.net
-            .evaluate(start, actions, n, horizon, self.value, self.noise, returns)
+            .evaluate(start, actions, n, horizon, self.score, self.noise, returns)
             .map_err(|e| format!("the world model's evaluate failed: {e}"))
     }
 
@@ -187,6 +192,11 @@ impl<'a> DreamerModel<'a> {
     }
 
     fn scores(&mut self, actions: &[f32], n: usize, h: usize) -> candle_core::Result<Vec<f32>> {
+        if h < 2 {
+            candle_core::bail!(
+                "evaluate needs a horizon of at least 2 (R₁ reads r_1..r_(H−1)), got {h}"
+            );
+        }
         let wm = &self.agent.wm_frozen;
         let a_dim = wm.action_dim;
         let dev = self.start.deter.device().clone();
@@ -205,17 +215,15 @@ impl<'a> DreamerModel<'a> {
             context,
         };
         let reward = imag.per_step(&wm.reward)?; // (H+1, n)
-        let score = if self.use_value {
-            if h < 2 {
-                candle_core::bail!("evaluate with a value needs a horizon of at least 2, got {h}");
-            }
-            let b = &self.agent.cfg.behavior;
-            let value = imag.values(&self.agent.slow_critic)?;
-            lambda_return(&reward, &value, b.discount, b.discount_lambda)?.get(1)?
+        let value = if self.use_value {
+            imag.values(&self.agent.slow_critic)?
         } else {
-            reward.narrow(0, 1, h)?.sum(0)?
+            reward.zeros_like()?
         };
-        score.to_vec1::<f32>()
+        let b = &self.agent.cfg.behavior;
+        lambda_return(&reward, &value, b.discount, b.discount_lambda)?
+            .get(1)?
+            .to_vec1::<f32>()
     }
 
     fn rollout(&mut self, n: usize, h: usize, sample: bool) -> candle_core::Result<Vec<f32>> {
@@ -292,16 +300,14 @@ mod tests {
         }
     }
 
-    /// The kernel model gives the candle model's returns and actions, and draws the same random
-    /// numbers, from the same posterior: evaluate with and without the value, policy rollouts
-    /// sampled and not, twice in a row (the second call reuses the buffers).
-    #[test]
-    fn kernel_model_calls_match_the_candle_model() {
+    /// A tiny state agent trained once (so that the reward head and the critics are not at their
+    /// initial zeros), with a host and a candle acting state at the same posterior after two
+    /// observations; the two acting streams, equal, and the stream that made the rest.
+    fn observed_agent() -> (Dreamer, ActState, ActState, Rng, Rng, Rng) {
         let dev = Device::Cpu;
         let mut rng = Rng::new(4);
         let obs = ObsSpace::State { dim: 5 };
         let mut agent = Dreamer::new(&tiny_cfg(), &obs, 2, &mut rng, &dev).unwrap();
-        // Trained once so that the reward head and the critics are not at their initial zeros.
         let batch = random_batch(&mut rng, &obs, 2, 4, 2);
         agent.update(&batch, &mut rng).unwrap();
         let mut host = agent.initial_act_state_host().unwrap();
@@ -319,6 +325,18 @@ mod tests {
             h.action.copy_from_slice(&a);
             agent.took(c, &a).unwrap();
         }
+        (agent, host, cand, rng_k, rng_c, rng)
+    }
+
+    /// The kernel model gives the candle model's returns and actions, and draws the same random
+    /// numbers, from the same posterior: evaluate with and without the value, policy rollouts
+    /// sampled and not, twice in a row (the second call reuses the buffers).
+    #[test]
+    fn kernel_model_calls_match_the_candle_model() {
+        let (mut agent, mut host, mut cand, mut rng_k, mut rng_c, mut rng) = observed_agent();
+        let (ActState::Host(h), ActState::Candle(c)) = (&mut host, &mut cand) else {
+            unreachable!()
+        };
         let (gamma, lambda) = (
             agent.cfg.behavior.discount as f32,
             agent.cfg.behavior.discount_lambda as f32,
@@ -332,7 +350,11 @@ mod tests {
                     net: agent.imagine_net().unwrap(),
                     start: h,
                     noise: &mut rng_k,
-                    value: use_value.then_some((gamma, lambda)),
+                    score: Score {
+                        gamma,
+                        lambda,
+                        value: use_value,
+                    },
                 };
                 km.evaluate(&actions, n, hz, &mut rk).unwrap();
                 let (latent, context) = (c.latent.clone(), c.context.clone());
@@ -355,7 +377,11 @@ mod tests {
                     net: agent.imagine_net().unwrap(),
                     start: h,
                     noise: &mut rng_k,
-                    value: None,
+                    score: Score {
+                        gamma,
+                        lambda,
+                        value: false,
+                    },
                 };
                 km.policy_rollout(n, hz, sample, &mut ak).unwrap();
                 let (latent, context) = (c.latent.clone(), c.context.clone());
@@ -369,14 +395,87 @@ mod tests {
                 assert_eq!(rng_k.state(), rng_c.state(), "policy_rollout's draws");
             }
         }
-        // A value needs two steps, on both paths.
+        // R₁ needs two steps, with and without the value, on both paths.
+        for value in [true, false] {
+            let mut km = KernelModel {
+                net: agent.imagine_net().unwrap(),
+                start: h,
+                noise: &mut rng_k,
+                score: Score {
+                    gamma,
+                    lambda,
+                    value,
+                },
+            };
+            let e = km.evaluate(&[0.0; 2], 1, 1, &mut [0.0]).unwrap_err();
+            assert!(e.contains("horizon of at least 2"), "{e}");
+            let (latent, context) = (c.latent.clone(), c.context.clone());
+            let mut cm = DreamerModel::new(&agent, latent, context, &mut rng_c, value);
+            let e = cm.evaluate(&[0.0; 2], 1, 1, &mut [0.0]).unwrap_err();
+            assert!(e.contains("horizon of at least 2"), "{e}");
+        }
+    }
+
+    /// Without the value both paths score a sequence as the reference does with `use_value =
+    /// false`: its λ-return with every value zero, R₁ = Σ_{t=1}^{H−1} (γλ)^{t−1}·r_t, the reward of
+    /// the last state unread. The rewards come from rolling the same actions through the prior
+    /// on a copy of the stream; the sum is written out here.
+    #[test]
+    fn reward_only_score_is_the_lambda_return_with_zero_values() {
+        let (mut agent, mut host, mut cand, mut rng_k, mut rng_c, mut rng) = observed_agent();
+        let (ActState::Host(h), ActState::Candle(c)) = (&mut host, &mut cand) else {
+            unreachable!()
+        };
+        let b = &agent.cfg.behavior;
+        let (gamma, lambda) = (b.discount as f32, b.discount_lambda as f32);
+        let (n, hz) = (6, 4);
+        let actions = rng.uniform_vec(n * hz * 2, -1.0, 1.0);
+
+        let wm = &agent.wm_frozen;
+        let mut noise = rng_c.clone();
+        let acts = Tensor::from_slice(&actions, (n, hz, 2), &Device::Cpu).unwrap();
+        let rep = |t: &Tensor| t.broadcast_as((n, t.dim(1).unwrap())).unwrap().contiguous();
+        let mut s = State {
+            stoch: rep(&c.latent.stoch).unwrap(),
+            deter: rep(&c.latent.deter).unwrap(),
+        };
+        // rewards[t − 1][i] = r_t of sequence i, t = 1..H.
+        let mut rewards: Vec<Vec<f32>> = Vec::new();
+        for t in 0..hz {
+            let a = acts.narrow(1, t, 1).unwrap().squeeze(1).unwrap();
+            s = wm.rssm.img_step(&s, &a, &mut noise, false).unwrap();
+            let r = wm.reward.forward_cat(&s.stoch, &s.deter).unwrap();
+            rewards.push(r.squeeze(1).unwrap().to_vec1().unwrap());
+        }
+        let gl = gamma * lambda;
+        let want: Vec<f32> = (0..n)
+            .map(|i| rewards[0][i] + gl * rewards[1][i] + gl * gl * rewards[2][i])
+            .collect();
+        let summed: Vec<f32> = (0..n)
+            .map(|i| (0..hz).map(|t| rewards[t][i]).sum())
+            .collect();
+        assert!(
+            want.iter().zip(&summed).any(|(w, s)| (w - s).abs() > 1e-2),
+            "the λ-return must differ from the plain sum here: {want:?} vs {summed:?}"
+        );
+
+        let mut got_k = vec![0.0; n];
         let mut km = KernelModel {
             net: agent.imagine_net().unwrap(),
             start: h,
             noise: &mut rng_k,
-            value: Some((gamma, lambda)),
+            score: Score {
+                gamma,
+                lambda,
+                value: false,
+            },
         };
-        let e = km.evaluate(&[0.0; 2], 1, 1, &mut [0.0]).unwrap_err();
-        assert!(e.contains("horizon of at least 2"), "{e}");
+        km.evaluate(&actions, n, hz, &mut got_k).unwrap();
+        let mut got_c = vec![0.0; n];
+        let (latent, context) = (c.latent.clone(), c.context.clone());
+        let mut cm = DreamerModel::new(&agent, latent, context, &mut rng_c, false);
+        cm.evaluate(&actions, n, hz, &mut got_c).unwrap();
+        close(&got_k, &want, "the kernel model's reward-only score");
+        close(&got_c, &want, "the candle model's reward-only score");
     }
 }

@@ -719,6 +719,11 @@ impl Trainer {
             }
             total += ret;
         }
+        // Training must not plan on from the last eval episode's warm start: the reference resets
+        // its planner at every episode's first step, and its evaluations fall on episode starts.
+        if let Some(p) = &mut self.planner {
+            p.reset()?;
+        }
         self.st.evals += 1;
         Ok(total / n as f64)
     }
@@ -1154,5 +1159,40 @@ impl Trainer {
             eprintln!();
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::config::FinetuneConfig;
+
+    /// An evaluation leaves the planner reset, so the training step after it does not plan on
+    /// from the last eval episode's kept mean: its state equals its own state after `reset()`.
+    /// Loads the point-mass env and the dyna-mpc planner from the workspace build.
+    #[test]
+    fn evaluation_leaves_the_planner_reset() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cfg = Config::preset("tiny").unwrap();
+        cfg.train.num_eval_episodes = 1;
+        cfg.finetune = Some(FinetuneConfig {
+            planner: "dyna_mpc".into(),
+            planner_config: "iterations = 2\nsamples = 16\nelites = 4".into(),
+            ..FinetuneConfig::default()
+        });
+        let opts = RunOptions {
+            dir: tmp.path().to_path_buf(),
+            progress: false,
+            device: Device::Cpu,
+        };
+        let mut t = Trainer::new(cfg, Registry::discover_default().unwrap(), &opts).unwrap();
+        t.evaluate().unwrap();
+        let p = t.planner.as_mut().expect("the run's planner");
+        let after_eval = p.save().unwrap();
+        p.reset().unwrap();
+        assert!(
+            after_eval == p.save().unwrap(),
+            "the planner kept a warm start from the evaluation"
+        );
     }
 }

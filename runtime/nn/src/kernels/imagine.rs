@@ -7,7 +7,8 @@
 //! * [`ImagineNet::evaluate`] scores action sequences `[n, H, A]` as Dyna-MPC does (reference notes
 //!   §10): the λ-return R₁ of reward-head means and slow-critic values, bootstrapped from v_H
 //!   (R_H = v_H, R_t = r_t + γ((1 − λ)·v_{t+1} + λ·R_{t+1})); only r_1..r_{H−1} and v_2..v_H enter
-//!   R₁, so only those are computed. Without a value (MPPI): Σ r_1..r_H.
+//!   R₁, so only those are computed. Without a value (MPPI) the same λ-return with every value
+//!   zero, as the reference's `use_value = false`: R₁ = Σ_{t=1}^{H−1} (γλ)^{t−1}·r_t (r_H unread).
 //! * [`ImagineNet::policy_rollout`] rolls the actor for H steps (its mean or a sample).
 //!
 //! Random draws are those of the candle path (`train::plan::DreamerModel`) in the same order:
@@ -19,6 +20,15 @@ use candle_core::{bail, Result};
 use super::act::{ActorNet, ActorScratch};
 use super::plan::{ImagNet, MlpNet, PriorScratch};
 use crate::rng::Rng;
+
+/// How [`ImagineNet::evaluate`] scores a rollout: the λ-return R₁ with discount `gamma` and
+/// `lambda`, bootstrapped by the slow critic when `value`, else with every value zero.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Score {
+    pub gamma: f32,
+    pub lambda: f32,
+    pub value: bool,
+}
 
 /// The weights a planner's model calls read, and the buffers of those calls.
 pub struct ImagineNet {
@@ -139,8 +149,8 @@ impl ImagineNet {
         );
     }
 
-    /// Scores n action sequences `actions` `[n, h, A]` from `start` into `returns` `[n]`: with
-    /// `value` = (γ, λ), the λ-return R₁ (h ≥ 2); without, the summed rewards r_1..r_h.
+    /// Scores n action sequences `actions` `[n, h, A]` from `start` into `returns` `[n]`: the
+    /// λ-return R₁ as `score` says (h ≥ 2).
     #[allow(clippy::too_many_arguments)]
     pub fn evaluate(
         &mut self,
@@ -148,7 +158,7 @@ impl ImagineNet {
         actions: &[f32],
         n: usize,
         h: usize,
-        value: Option<(f32, f32)>,
+        score: Score,
         rng: &mut Rng,
         returns: &mut [f32],
     ) -> Result<()> {
@@ -160,8 +170,8 @@ impl ImagineNet {
                 returns.len()
             );
         }
-        if value.is_some() && h < 2 {
-            bail!("evaluate with a value needs a horizon of at least 2, got {h}");
+        if h < 2 {
+            bail!("evaluate needs a horizon of at least 2 (R₁ reads r_1..r_(H−1)), got {h}");
         }
         self.ensure(n, h);
         self.start(start, n);
@@ -175,27 +185,24 @@ impl ImagineNet {
             self.step(t, n, rng);
         }
         let (mut r, mut v) = (std::mem::take(&mut self.r), std::mem::take(&mut self.v));
-        match value {
-            None => {
-                self.head(false, 1, h, n, &mut r[..h * n]);
-                for (i, out) in returns.iter_mut().enumerate() {
-                    *out = (0..h).map(|t| r[t * n + i]).sum();
-                }
+        // r[(t − 1)·n + i] = r_t for t in 1..h; v[(t − 2)·n + i] = v_t for t in 2..=h.
+        self.head(false, 1, h - 1, n, &mut r[..(h - 1) * n]);
+        if score.value {
+            self.head(true, 2, h - 1, n, &mut v[..(h - 1) * n]);
+        }
+        let Score {
+            gamma,
+            lambda,
+            value,
+        } = score;
+        for (i, out) in returns.iter_mut().enumerate() {
+            let vt = |t: usize| if value { v[(t - 2) * n + i] } else { 0.0 };
+            let mut ret = vt(h);
+            for t in (1..h).rev() {
+                let mix = (1.0 - lambda) * vt(t + 1) + lambda * ret;
+                ret = r[(t - 1) * n + i] + gamma * mix;
             }
-            Some((gamma, lambda)) => {
-                // r[(t − 1)·n + i] = r_t for t in 1..h; v[(t − 2)·n + i] = v_t for t in 2..=h.
-                self.head(false, 1, h - 1, n, &mut r[..(h - 1) * n]);
-                self.head(true, 2, h - 1, n, &mut v[..(h - 1) * n]);
-                for (i, out) in returns.iter_mut().enumerate() {
-                    let vt = |t: usize| v[(t - 2) * n + i];
-                    let mut ret = vt(h);
-                    for t in (1..h).rev() {
-                        let mix = (1.0 - lambda) * vt(t + 1) + lambda * ret;
-                        ret = r[(t - 1) * n + i] + gamma * mix;
-                    }
-                    *out = ret;
-                }
-            }
+            *out = ret;
         }
         (self.r, self.v) = (r, v);
         Ok(())
