@@ -85,6 +85,15 @@ fn a_library_without_a_manifest_is_named_and_added_in_one_command() {
     ]);
     assert!(ok, "{err}");
     assert!(to.join("libdropped.so").exists() && to.join("libdropped.plugin.toml").exists());
+    // A library that exports no `rv_plugin_entry` (libreverie_c.so) is not named, even
+    // without a manifest.
+    std::fs::copy(
+        build_dir().join("libreverie_c.so"),
+        dir.path().join("libreverie_c.so"),
+    )
+    .unwrap();
+    let (ok, _, err) = reverie(&["plugins", "list", "--plugin-path", folder]);
+    assert!(ok && !err.contains("libreverie_c.so"), "{err}");
     // A file that is not a plugin gets no manifest.
     let junk = dir.path().join("libjunk.so");
     std::fs::write(&junk, b"not a library").unwrap();
@@ -135,6 +144,11 @@ fn plugins_list_shows_first_party_and_c_plugins_with_kinds() {
             tasks.trim_start().starts_with("tasks:") && tasks.contains(t),
             "{t} not in `{tasks}`"
         );
+    }
+    // The build folder's libraries that export no `rv_plugin_entry` (the C API, the Python
+    // extension) get no advice to add a manifest.
+    for lib in ["libreverie_c.so", "libreverie_py.so"] {
+        assert!(!err.contains(lib), "{err}");
     }
 }
 

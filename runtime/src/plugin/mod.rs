@@ -16,6 +16,7 @@
 //! (the workspace's build output). Listing reads manifests only; a library is loaded (and never
 //! unloaded) when one of its plugins is first used or checked.
 
+mod elf;
 mod error;
 mod instance;
 mod library;

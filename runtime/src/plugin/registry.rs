@@ -110,12 +110,20 @@ impl Registry {
                 .collect();
             manifests.sort();
             // Libraries without a manifest are not loaded (listing runs no plugin code) but are
-            // named, so a dropped-in plugin is not silently ignored.
+            // named, so a dropped-in plugin is not silently ignored: those that export the entry
+            // point, read from their dynamic symbols (a library that is not ELF, or cannot be
+            // read, is named too; loading it says more).
             let ext = format!(".{}", std::env::consts::DLL_EXTENSION);
             let mut bare: Vec<PathBuf> = files
                 .iter()
                 .filter(|p| named(p, &|n| n.starts_with("lib") && n.ends_with(&ext)))
                 .filter(|p| !Manifest::path_for_library(p).exists())
+                .filter(|p| {
+                    !matches!(
+                        super::elf::exports(p, reverie_sdk::RV_ENTRY_SYMBOL),
+                        Ok(Some(false))
+                    )
+                })
                 .cloned()
                 .collect();
             bare.sort();
@@ -168,8 +176,9 @@ impl Registry {
         })
     }
 
-    /// Libraries in the search path without a manifest (not loaded; `reverie plugins add` makes
-    /// one).
+    /// Libraries in the search path that export `rv_plugin_entry` but have no manifest (not
+    /// loaded; `reverie plugins add` makes one). Libraries that do not export it are not plugins
+    /// and are not named.
     pub fn unlisted(&self) -> &[PathBuf] {
         &self.unlisted
     }
@@ -271,5 +280,52 @@ impl Registry {
     /// Creates an environment instance.
     pub fn env(&self, id: &str, config_toml: &str) -> Result<Env, PluginError> {
         Env::create(self.of_kind(id, Kind::Env)?, config_toml)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plugin::elf::tests::shared_library;
+
+    const ENTRY: &str =
+        "const void *rv_plugin_entry(unsigned v, unsigned *o) { (void)v; (void)o; return 0; }\n";
+
+    /// Only a library that exports `rv_plugin_entry` and has no manifest is named as unlisted: a
+    /// library that exports no entry (as `libreverie_c.so`) is not a plugin, and a plugin with
+    /// its manifest is listed from the manifest. None of them is loaded.
+    #[test]
+    fn only_entry_exporting_libraries_without_a_manifest_are_unlisted() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        shared_library(d, "libhelper.so", "int helper(void) { return 1; }\n");
+        let bare = shared_library(d, "libbare.so", ENTRY);
+        let with = shared_library(d, "libwith.so", ENTRY);
+        std::fs::write(
+            Manifest::path_for_library(&with),
+            "abi_version = 1\n\n[[plugins]]\nid = \"org.example.with\"\nkind = \"env\"\n\
+             version = \"0.1.0\"\n",
+        )
+        .unwrap();
+        let r = Registry::discover(vec![d.to_path_buf()]).unwrap();
+        assert_eq!(r.unlisted(), [bare], "libhelper.so is no plugin candidate");
+        let ids: Vec<&str> = r.listed().iter().map(|l| l.plugin.id.as_str()).collect();
+        assert_eq!(ids, ["org.example.with"]);
+        assert!(r.skipped().is_empty(), "{:?}", r.skipped());
+    }
+
+    /// The workspace's own C API library, when built beside the tests, is no plugin candidate.
+    #[test]
+    fn the_c_api_library_is_not_a_plugin_candidate() {
+        let Some(lib) = default_search_path()
+            .into_iter()
+            .map(|d| d.join(format!("libreverie_c.{}", std::env::consts::DLL_EXTENSION)))
+            .find(|p| p.exists())
+        else {
+            eprintln!("libreverie_c is not built here; nothing to check");
+            return;
+        };
+        let found = crate::plugin::elf::exports(&lib, reverie_sdk::RV_ENTRY_SYMBOL).unwrap();
+        assert_eq!(found, Some(false), "{}", lib.display());
     }
 }
