@@ -7,6 +7,9 @@ here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 # libmujoco 3.17.0, the DMC model files and the Mesa packages for headless rendering (dmc env plugin).
 bash "$here/setup-mujoco.sh"
 
+# Slurm and munge for the protocol runner's one-node cluster test (runtime/tests/protocol_slurm.rs).
+bash "$here/setup-slurm.sh"
+
 # A TrueType font for the text in plots and image strips (reverie plot; REVERIE_FONT overrides).
 if [ "${REVERIE_SKIP_APT:-0}" != 1 ] && [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ]; then
   echo "setup: installing fonts-dejavu-core"

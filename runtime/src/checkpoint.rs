@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
 
-use crate::replay::atomic_write;
+use crate::files::atomic_write;
 
 pub const FORMAT_VERSION: u32 = 1;
 

@@ -13,8 +13,10 @@ pub mod agent;
 pub mod behavior;
 pub mod checkpoint;
 pub mod cli;
+pub mod files;
 pub mod model;
 pub mod plugin;
+pub mod protocol;
 pub mod replay;
 pub mod train;
 

@@ -3,7 +3,9 @@
 mod agent;
 mod bundle;
 mod env;
+mod plot;
 mod plugins;
+mod protocol;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -36,7 +38,10 @@ enum Command {
     /// Fine-tune on a task from a pre-training snapshot (or from scratch).
     Finetune(train::FinetuneArgs),
     /// Draw a run's learning curves to PNG.
-    Plot(train::PlotArgs),
+    Plot(plot::PlotArgs),
+    /// Plan, run (here or on Slurm), follow and report a study matrix: the URLB protocol.
+    #[command(subcommand)]
+    Protocol(protocol::ProtocolCommand),
     /// Serve a trained checkpoint through the step API.
     #[command(subcommand)]
     Agent(agent::AgentCommand),
@@ -63,7 +68,8 @@ pub fn main() -> ExitCode {
         Command::Train(a) => train::run(&cli, a),
         Command::Pretrain(a) => train::pretrain(&cli, a),
         Command::Finetune(a) => train::finetune(&cli, a),
-        Command::Plot(a) => train::plot(a),
+        Command::Plot(a) => plot::run(a),
+        Command::Protocol(c) => protocol::run(&cli, c),
         Command::Agent(c) => agent::run(&cli, c),
         Command::Bundle(a) => bundle::run(&cli, a),
     };

@@ -92,7 +92,7 @@ fn add(path: &Path, to: Option<&Path>, config: &str) -> anyhow::Result<()> {
         }
     };
     let manifest = Manifest::path_for_library(&library);
-    crate::replay::atomic_write(&manifest, Manifest::text_for(&lib).as_bytes())?;
+    crate::files::atomic_write(&manifest, Manifest::text_for(&lib).as_bytes())?;
     println!("wrote {}", manifest.display());
     Ok(())
 }

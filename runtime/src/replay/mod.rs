@@ -24,11 +24,11 @@
 
 use std::collections::VecDeque;
 use std::fs::{self, File};
-use std::io::Write;
 #[cfg(unix)]
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
+use crate::files::atomic_write;
 use anyhow::{bail, Context, Result};
 use reverie_nn::Rng;
 
@@ -151,23 +151,6 @@ fn read_f32s(f: &File, off: usize, n: usize, out: &mut Vec<f32>) -> Result<()> {
         buf.chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
     );
-    Ok(())
-}
-
-/// Writes `bytes` to `path` atomically: temp file in the same folder, fsync, rename, fsync dir.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().context("path has no parent")?;
-    let name = path.file_name().context("path has no file name")?;
-    let tmp = dir.join(format!(".{}.tmp", name.to_string_lossy()));
-    {
-        let mut f = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    if let Ok(d) = File::open(dir) {
-        let _ = d.sync_all();
-    }
     Ok(())
 }
 

@@ -136,6 +136,12 @@ pub struct FinetuneConfig {
     pub init_actor: bool,
     /// Copy the critic and the slow critic too.
     pub init_critic: bool,
+    /// Skill agents: restore the pre-trained skill explorer (DIAYN's discriminator, APS's φ) from
+    /// the snapshot, so that APS regresses the task's skill on the φ its actor's skills were
+    /// trained with (quirk Q19). False: a fresh explorer, as the reference builds (its
+    /// `init_from` copies only the world model and the actor-critic), so APS regresses on an
+    /// untrained φ.
+    pub init_explorer: bool,
     /// The planner that acts from `mpc_from_frames` on (and in evaluation): a plugin id or a
     /// short name (`dyna_mpc`, `mppi`, `actor`); empty: the actor acts directly.
     pub planner: String,
@@ -164,6 +170,7 @@ impl Default for FinetuneConfig {
             from: String::new(),
             init_actor: true,
             init_critic: false,
+            init_explorer: true,
             planner: String::new(),
             planner_config: String::new(),
             planner_value: true,
@@ -236,6 +243,43 @@ impl Config {
     }
 }
 
+impl Config {
+    /// Applies `a.b.c=value` overrides (`--set`, TOML value syntax; a bare word is a string)
+    /// through the config's TOML form; an unknown key is refused.
+    pub fn with_overrides(self, sets: &[String]) -> Result<Config> {
+        if sets.is_empty() {
+            return Ok(self);
+        }
+        let mut v = toml::Value::try_from(&self)?;
+        for s in sets {
+            let (key, val) = s
+                .split_once('=')
+                .with_context(|| format!("--set {s}: expected KEY=VALUE"))?;
+            let parsed: toml::Value = toml::from_str::<toml::Table>(&format!("x = {val}"))
+                .map(|mut t| t.remove("x").unwrap())
+                .unwrap_or_else(|_| toml::Value::String(val.to_string()));
+            let mut cur = &mut v;
+            let parts: Vec<&str> = key.trim().split('.').collect();
+            for (i, p) in parts.iter().enumerate() {
+                let table = cur
+                    .as_table_mut()
+                    .with_context(|| format!("--set {key}: {p} is not a table"))?;
+                if i + 1 == parts.len() {
+                    if !table.contains_key(*p) {
+                        bail!("--set {key}: no such config key");
+                    }
+                    table.insert(p.to_string(), parsed.clone());
+                    break;
+                }
+                cur = table
+                    .get_mut(*p)
+                    .with_context(|| format!("--set {key}: no such config key"))?;
+            }
+        }
+        Ok(v.try_into()?)
+    }
+}
+
 /// The lines in which two values' TOML forms differ, as `- key = old` / `+ key = new`, keys
 /// dotted from the top (`train.seed`).
 pub fn diff<T: Serialize>(old: &T, new: &T) -> Result<Vec<String>> {
@@ -297,6 +341,102 @@ fn resolve_env_name(name: &str) -> (String, Vec<(String, toml::Value)>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn overrides_set_nested_keys_and_reject_unknown_ones() {
+        let cfg = Config::preset("tiny").unwrap();
+        let c = cfg
+            .clone()
+            .with_overrides(&[
+                "train.batch_size=3".into(),
+                "agent.model.rssm.deter=7".into(),
+                "env.obs=pixels".into(),
+            ])
+            .unwrap();
+        assert_eq!(c.train.batch_size, 3);
+        assert_eq!(c.agent.model.rssm.deter, 7);
+        assert_eq!(c.env.obs, ObsKind::Pixels);
+        assert!(cfg
+            .clone()
+            .with_overrides(&["train.batchsize=3".into()])
+            .is_err());
+        assert!(cfg.with_overrides(&["train.batch_size".into()]).is_err());
+    }
+
+    /// `--set` fuzzed: keys drawn from the preset's own (and broken ones),
+    /// values from the extremes (sizes 0, −1, 2⁶³−1, NaN, strings, arrays, tables, broken TOML);
+    /// `with_overrides`, `validate` and `domain` must return, never panic.
+    #[test]
+    fn set_overrides_with_extreme_values_never_panic() {
+        fn leaves(v: &toml::Value, path: String, out: &mut Vec<String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, x) in t {
+                        let p = if path.is_empty() {
+                            k.clone()
+                        } else {
+                            format!("{path}.{k}")
+                        };
+                        leaves(x, p, out);
+                    }
+                }
+                _ => out.push(path),
+            }
+        }
+        let values = [
+            "0",
+            "-1",
+            "9223372036854775807",
+            "1e300",
+            "nan",
+            "inf",
+            "-0.0",
+            "\"\"",
+            "\"x\"",
+            "[]",
+            "[1, 2]",
+            "{ a = 1 }",
+            "true",
+            "[",
+            "\"\\u0000\"",
+            "65537",
+            "4.5",
+        ];
+        let mut rng = reverie_nn::Rng::new(14);
+        for preset in ["tiny", "tiny-pixels", "cpu"] {
+            let cfg = Config::preset(preset).unwrap();
+            let mut keys = Vec::new();
+            leaves(
+                &toml::Value::try_from(&cfg).unwrap(),
+                String::new(),
+                &mut keys,
+            );
+            keys.extend([
+                "agent".into(),
+                "agent.model.rssm".into(),
+                "x.y.z".into(),
+                "".into(),
+            ]);
+            let pick =
+                |rng: &mut reverie_nn::Rng, n: usize| (rng.uniform() * n as f32) as usize % n;
+            for _ in 0..1500 {
+                let sets: Vec<String> = (0..1 + pick(&mut rng, 3))
+                    .map(|_| {
+                        let k = &keys[pick(&mut rng, keys.len())];
+                        format!("{k}={}", values[pick(&mut rng, values.len())])
+                    })
+                    .collect();
+                let r = std::panic::catch_unwind(|| {
+                    if let Ok(c) = cfg.clone().with_overrides(&sets) {
+                        if c.validate().is_ok() {
+                            let _ = c.domain();
+                        }
+                    }
+                });
+                assert!(r.is_ok(), "{preset}: --set {sets:?} panicked");
+            }
+        }
+    }
 
     #[test]
     fn presets_parse_and_reference_defaults_hold() {

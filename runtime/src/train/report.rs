@@ -1,4 +1,5 @@
-//! PNG output: learning curves (`reverie plot`) and Dreamer-style open-loop prediction strips.
+//! PNG output: learning curves (`reverie plot`), interval charts of aggregate scores (`reverie
+//! protocol report`) and Dreamer-style open-loop prediction strips.
 //!
 //! Text needs a TrueType font: `REVERIE_FONT` names one, else DejaVu Sans / Liberation Sans are
 //! looked up at their usual Linux paths; without any font the images are drawn without text.
@@ -143,6 +144,96 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
                 .border_style(BLACK)
                 .position(SeriesLabelPosition::UpperRight)
                 .draw()
+                .map_err(|e| anyhow!("{e}"))?;
+        }
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// One row of an interval chart: a point estimate and its interval.
+pub struct Interval {
+    pub label: String,
+    pub value: f64,
+    pub low: f64,
+    pub high: f64,
+}
+
+/// Draws panels (title, rows) side by side into one PNG, rliable's way: a row per label, its
+/// interval as a bar and its point estimate as a dot, on a shared x axis.
+pub fn plot_intervals(path: &Path, title: &str, panels: &[(String, Vec<Interval>)]) -> Result<()> {
+    let text = font_available();
+    let n = panels.iter().map(|p| p.1.len()).max().unwrap_or(0).max(1);
+    let h = 90 + 45 * n as u32;
+    let root =
+        BitMapBackend::new(path, (500 * panels.len().max(1) as u32 + 220, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = if text {
+        root.titled(title, ("sans-serif", 20))
+            .map_err(|e| anyhow!("{e}"))?
+    } else {
+        root
+    };
+    let (x0, x1) = panels
+        .iter()
+        .flat_map(|p| p.1.iter())
+        .filter(|i| i.low.is_finite() && i.high.is_finite())
+        .fold((f64::MAX, f64::MIN), |(a, b), i| {
+            (a.min(i.low), b.max(i.high))
+        });
+    if x0 > x1 {
+        anyhow::bail!("no finite interval to draw into {}", path.display());
+    }
+    let pad = ((x1 - x0) * 0.08).max(1e-3);
+    let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    // The first panel carries the row labels.
+    let (first, rest) = root.split_horizontally(720);
+    let mut areas = vec![first];
+    if panels.len() > 1 {
+        areas.extend(rest.split_evenly((1, panels.len() - 1)));
+    }
+    for (k, (area, (name, rows))) in areas.iter().zip(panels).enumerate() {
+        let mut chart = ChartBuilder::on(area);
+        chart.margin(12);
+        if text {
+            chart
+                .x_label_area_size(35)
+                .y_label_area_size(if k == 0 { 220 } else { 10 })
+                .caption(name.as_str(), ("sans-serif", 18));
+        }
+        let labels: Vec<String> = rows.iter().map(|r| r.label.clone()).collect();
+        let mut chart = chart
+            .build_cartesian_2d((x0 - pad)..(x1 + pad), -0.5..(rows.len() as f64 - 0.5))
+            .map_err(|e| anyhow!("{e}"))?;
+        let fmt = |y: &f64| {
+            let i = y.round();
+            if (y - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() && k == 0 {
+                labels[i as usize].clone()
+            } else {
+                String::new()
+            }
+        };
+        let mut mesh = chart.configure_mesh();
+        if text {
+            mesh.x_desc("normalised score")
+                .y_labels(rows.len() * 2 + 1)
+                .y_label_formatter(&fmt)
+                .disable_y_mesh();
+        } else {
+            mesh.x_labels(0).y_labels(0);
+        }
+        mesh.draw().map_err(|e| anyhow!("{e}"))?;
+        for (i, r) in rows.iter().enumerate() {
+            let c = colours[i % colours.len()];
+            let y = i as f64;
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(r.low, y - 0.25), (r.high, y + 0.25)],
+                    c.mix(0.35).filled(),
+                )))
+                .map_err(|e| anyhow!("{e}"))?;
+            chart
+                .draw_series(std::iter::once(Circle::new((r.value, y), 5, c.filled())))
                 .map_err(|e| anyhow!("{e}"))?;
         }
     }

@@ -1,0 +1,406 @@
+//! `reverie protocol`: a study matrix planned, run on this machine or on Slurm, read back and
+//! reported (crate::protocol does the work).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Subcommand;
+
+use super::Cli;
+use crate::protocol::matrix::{Matrix, Plan, Stage};
+use crate::protocol::runner::{exec, run_local, ExecOptions, Root, Status};
+use crate::protocol::slurm::{self, SlurmOptions};
+use crate::protocol::{estimate, report};
+
+#[derive(Subcommand, Debug)]
+pub(super) enum ProtocolCommand {
+    /// Expand a matrix into its runs and dependencies and print them with a compute estimate.
+    Plan {
+        matrix: PathBuf,
+        /// Also write the plan into this study root (what `run` and `slurm` do first).
+        #[arg(long, value_name = "DIR")]
+        root: Option<PathBuf>,
+        /// Print one `reverie` command per run instead (the job list), in dependency order.
+        #[arg(long)]
+        commands: bool,
+    },
+    /// Run the plan on this machine, N runs at a time; done runs are skipped, stopped ones resume.
+    Run {
+        /// The matrix (absent: the plan already in --root).
+        matrix: Option<PathBuf>,
+        #[arg(long, value_name = "DIR")]
+        root: PathBuf,
+        /// Runs at a time.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        /// Threads per run (default: the matrix's `threads`, else this machine's cores / jobs).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Execute one run of a study root to its end (what each Slurm array task runs).
+    Exec {
+        root: PathBuf,
+        /// The run's id (`reverie protocol status` lists them).
+        #[arg(long, conflicts_with_all = ["stage", "index"])]
+        id: Option<String>,
+        /// With --index: the index-th run of this stage (pretrain or finetune).
+        #[arg(long, requires = "index")]
+        stage: Option<String>,
+        #[arg(long, requires = "stage")]
+        index: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+    },
+    /// Write the plan as Slurm job arrays (pre-training, then fine-tuning after it) and submit.
+    Slurm {
+        matrix: PathBuf,
+        /// The study root: a folder every node sees (a shared file system).
+        #[arg(long, value_name = "DIR")]
+        root: PathBuf,
+        /// CPUs per array task (the run's threads).
+        #[arg(long, default_value_t = 2)]
+        cpus: usize,
+        /// Memory per task in MiB (0: the partition's default).
+        #[arg(long, default_value_t = 0)]
+        mem: u64,
+        #[arg(long, default_value = "")]
+        partition: String,
+        /// Time limit per task (e.g. 2-00:00:00).
+        #[arg(long, default_value = "")]
+        time: String,
+        /// An extra #SBATCH option, e.g. --sbatch=--gres=gpu:1 (repeatable).
+        #[arg(long = "sbatch", value_name = "OPTION", allow_hyphen_values = true)]
+        sbatch: Vec<String>,
+        /// Submit with sbatch after writing (otherwise: run <root>/slurm/submit.sh yourself).
+        #[arg(long)]
+        submit: bool,
+    },
+    /// Where every run of a study root stands.
+    Status { root: PathBuf },
+    /// Normalised scores and the paper's figures from a study root's results table.
+    Report {
+        root: PathBuf,
+        /// Output folder (default <root>/report).
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+}
+
+pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
+    match c {
+        ProtocolCommand::Plan {
+            matrix,
+            root,
+            commands,
+        } => {
+            let plan = Matrix::load(matrix)?.expand()?;
+            if let Some(r) = root {
+                Root::new(r).init(&plan)?;
+            }
+            if *commands {
+                print_commands(&plan);
+            } else {
+                print_plan(&plan, root.as_deref())?;
+            }
+            Ok(())
+        }
+        ProtocolCommand::Run {
+            matrix,
+            root,
+            jobs,
+            threads,
+        } => {
+            let root = Root::new(root);
+            let plan = match matrix {
+                Some(m) => {
+                    let plan = Matrix::load(m)?.expand()?;
+                    root.init(&plan)?;
+                    plan
+                }
+                None => root.plan()?,
+            };
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let threads = threads
+                .or(plan.matrix.threads)
+                .unwrap_or((cores / jobs.max(&1)).max(1));
+            let opts = exec_options(cli, threads)?;
+            eprintln!(
+                "protocol: {} runs in {}, {jobs} at a time, {threads} thread(s) each",
+                plan.runs.len(),
+                root.dir.display()
+            );
+            let report = |line: &str| eprintln!("[{}] {line}", clock());
+            let s = run_local(&root, &plan, *jobs, &opts, &report)?;
+            eprintln!(
+                "protocol: {} done before, {} finished now, {} failed, {} not started (a run they need failed)",
+                s.done_before,
+                s.finished.len(),
+                s.failed.len(),
+                s.blocked.len()
+            );
+            if !s.failed.is_empty() {
+                let ids: Vec<&str> = s.failed.iter().map(|(id, _)| id.as_str()).collect();
+                bail!(
+                    "{} run(s) failed: {} (their logs are in {}; fix the cause and run again: \
+                     finished runs are kept, stopped ones resume)",
+                    ids.len(),
+                    ids.join(", "),
+                    root.dir.join("logs").display()
+                );
+            }
+            Ok(())
+        }
+        ProtocolCommand::Exec {
+            root,
+            id,
+            stage,
+            index,
+            threads,
+        } => {
+            let root = Root::new(root);
+            let plan = root.plan()?;
+            let id = match (id, stage, index) {
+                (Some(id), _, _) => id.clone(),
+                (None, Some(s), Some(i)) => {
+                    slurm::task_run(&plan, parse_stage(s)?, *i, &root.dir)?.to_string()
+                }
+                _ => bail!("name the run: --id ID, or --stage pretrain|finetune --index I"),
+            };
+            let row = exec(&root, &plan, &id, &exec_options(cli, *threads)?)?;
+            println!(
+                "{id}: {} frames, {} updates, {:.0} s{}",
+                row.frames,
+                row.updates,
+                row.wall_s,
+                row.final_eval()
+                    .map_or(String::new(), |v| format!(", final eval {v:.1}"))
+            );
+            Ok(())
+        }
+        ProtocolCommand::Slurm {
+            matrix,
+            root,
+            cpus,
+            mem,
+            partition,
+            time,
+            sbatch,
+            submit,
+        } => {
+            std::fs::create_dir_all(root)
+                .with_context(|| format!("creating {}", root.display()))?;
+            let root = Root::new(&root.canonicalize()?);
+            let plan = Matrix::load(matrix)?.expand()?;
+            root.init(&plan)?;
+            let o = SlurmOptions {
+                exe: std::env::current_exe()?,
+                cpus: *cpus,
+                mem_mb: *mem,
+                partition: partition.clone(),
+                time: time.clone(),
+                extra: sbatch.clone(),
+                global_args: global_args(cli)?,
+            };
+            let w = slurm::write(&root, &plan, &o)?;
+            for p in [&w.pretrain, &w.finetune].into_iter().flatten() {
+                println!("wrote {}", p.display());
+            }
+            println!("wrote {}", w.submit.display());
+            if *submit {
+                let ids = slurm::submit(&w)?;
+                println!("submitted job(s) {}", ids.join(", "));
+            }
+            Ok(())
+        }
+        ProtocolCommand::Status { root } => print_status(&Root::new(root)),
+        ProtocolCommand::Report { root, out } => {
+            let root = Root::new(root);
+            let plan = root.plan()?;
+            let rows = root.table().rows()?;
+            let out = out.clone().unwrap_or_else(|| root.dir.join("report"));
+            let w = report::write(&plan.matrix, &rows, &out)?;
+            println!("wrote {}", w.markdown.display());
+            for f in &w.figures {
+                println!("wrote {}", f.display());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn parse_stage(s: &str) -> Result<Stage> {
+    match s {
+        "pretrain" => Ok(Stage::Pretrain),
+        "finetune" => Ok(Stage::Finetune),
+        _ => bail!("--stage {s}: expected pretrain or finetune"),
+    }
+}
+
+fn clock() -> String {
+    let s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    format!("{:02}:{:02}:{:02}", s / 3600 % 24, s / 60 % 60, s % 60)
+}
+
+/// The plugin folders of this invocation, absolute, for the child processes.
+fn global_args(cli: &Cli) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    for p in &cli.plugin_path {
+        let abs = p
+            .canonicalize()
+            .with_context(|| format!("--plugin-path {}", p.display()))?;
+        out.extend(["--plugin-path".into(), abs.display().to_string()]);
+    }
+    Ok(out)
+}
+
+fn exec_options(cli: &Cli, threads: usize) -> Result<ExecOptions> {
+    Ok(ExecOptions {
+        exe: std::env::current_exe().context("finding the reverie executable")?,
+        threads,
+        global_args: global_args(cli)?,
+    })
+}
+
+fn hours(s: f64) -> String {
+    if s < 36_000.0 {
+        format!("{:.1} h", s / 3600.0)
+    } else {
+        format!("{:.0} h", s / 3600.0)
+    }
+}
+
+fn print_plan(plan: &Plan, root: Option<&Path>) -> Result<()> {
+    let rows = match root {
+        Some(r) => Root::new(r).table().rows()?,
+        None => vec![],
+    };
+    let est = estimate::estimate(plan, &rows)?;
+    let m = &plan.matrix;
+    println!(
+        "{}: preset {}{}, {} pre-training and {} fine-tuning runs",
+        if m.name.is_empty() { "matrix" } else { &m.name },
+        m.preset,
+        m.obs.as_ref().map_or(String::new(), |o| format!(", {o}")),
+        plan.stage(Stage::Pretrain).count(),
+        plan.stage(Stage::Finetune).count()
+    );
+    println!(
+        "{:<58} {:>9} {:>8} {:>9}  needs",
+        "run", "frames", "updates", "estimate"
+    );
+    for (r, (u, s)) in plan.runs.iter().zip(&est) {
+        println!(
+            "{:<58} {:>9} {:>8} {:>9}  {}",
+            r.id,
+            r.frames,
+            u,
+            s.map_or("?".into(), hours),
+            r.needs
+                .as_ref()
+                .map_or(String::new(), |(p, f)| format!("{p} @ {f}"))
+        );
+    }
+    println!("compute, from measured seconds per update (wall time of whole runs):");
+    for stage in [Stage::Pretrain, Stage::Finetune] {
+        let mut seen: Vec<String> = Vec::new();
+        for r in plan.stage(stage) {
+            if let Some((s, from)) = estimate::seconds_per_update(plan, r, &rows) {
+                let line = format!(
+                    "  {} {}: {s:.2} s/update — {from}",
+                    stage.name(),
+                    r.cell.planner
+                );
+                if !seen.contains(&line) {
+                    println!("{line}");
+                    seen.push(line);
+                }
+            }
+        }
+    }
+    let known: f64 = est.iter().filter_map(|e| e.1).sum();
+    let unknown = est.iter().filter(|e| e.1.is_none()).count();
+    let threads =
+        plan.matrix
+            .threads
+            .unwrap_or_else(|| if plan.matrix.preset == "cpu" { 2 } else { 1 });
+    println!(
+        "  total: {} of runs one after another on this machine's kind of CPU ({} CPU-hours at {threads} \
+         thread(s) per run){}",
+        hours(known),
+        hours(known * threads as f64).trim_end_matches(" h"),
+        if unknown > 0 {
+            format!("; {unknown} run(s) without a measured figure for preset {}", plan.matrix.preset)
+        } else {
+            String::new()
+        }
+    );
+    println!(
+        "  GPU-hours: no measured figure (no GPU has been lent to this project; \
+         scripts/gpu-checks.sh times an update on one)"
+    );
+    Ok(())
+}
+
+fn print_commands(plan: &Plan) {
+    println!(
+        "# {} runs; ROOT is the study root, a fine-tune's --from its pre-training's snapshot",
+        plan.runs.len()
+    );
+    for r in &plan.runs {
+        let from = r.needs.as_ref().map_or(String::new(), |(p, f)| {
+            format!(" --from ROOT/runs/{p}/snapshots/<first at or after {f}>")
+        });
+        println!(
+            "reverie {} {} --run ROOT/runs/{}{from}",
+            r.stage.name(),
+            r.args
+                .iter()
+                .map(|a| if a.contains([' ', '"', '[']) {
+                    format!("'{a}'")
+                } else {
+                    a.clone()
+                })
+                .collect::<Vec<_>>()
+                .join(" "),
+            r.id
+        );
+    }
+}
+
+fn print_status(root: &Root) -> Result<()> {
+    let plan = root.plan()?;
+    let status = root.status(&plan)?;
+    let mut counts: Vec<(&str, usize)> = Vec::new();
+    for (r, st) in &status {
+        let detail = match st {
+            Status::Done(row) => format!(
+                "{} frames, {:.0} s{}",
+                row.frames,
+                row.wall_s,
+                row.final_eval()
+                    .map_or(String::new(), |v| format!(", final eval {v:.1}"))
+            ),
+            Status::Running { frames } => frames.map_or("no checkpoint yet".into(), |f| {
+                format!("checkpoint at {f} of {} frames", r.frames)
+            }),
+            Status::Partial { frames } => format!("checkpoint at {frames} of {} frames", r.frames),
+            Status::Ready => String::new(),
+            Status::Waiting => format!("needs {}", r.needs.as_ref().map_or("", |n| n.0.as_str())),
+        };
+        println!("{:<8} {:<58} {detail}", st.word(), r.id);
+        match counts.iter_mut().find(|c| c.0 == st.word()) {
+            Some(c) => c.1 += 1,
+            None => counts.push((st.word(), 1)),
+        }
+    }
+    let c: Vec<String> = counts.iter().map(|(w, n)| format!("{n} {w}")).collect();
+    println!(
+        "{}: {} runs: {}",
+        root.dir.display(),
+        status.len(),
+        c.join(", ")
+    );
+    Ok(())
+}
