@@ -9,10 +9,6 @@ use std::process::{Command, Output};
 
 use reverie_tests::{build_dir, built_library, host_summary, train_tiny, workspace};
 
-const POINTMASS: &str = "org.reverie.env.pointmass";
-/// The `tiny` preset's env config (configs/).
-const STATE_ENV: &str = "image_size = 0\nstate = true\naction_repeat = 2\nmax_steps = 100";
-
 /// `reverie bundle --checkpoint <checkpoint> --out <out>`.
 fn bundle(checkpoint: &Path, out: &Path) -> Output {
     built_library("reverie_c");
@@ -36,8 +32,6 @@ fn run_host(host: &Path, b: &Path, planner: &str) -> Output {
     Command::new(host)
         .arg(b.join("checkpoint/agent.safetensors"))
         .arg(b.join("plugins/libreverie_env_pointmass.so"))
-        .arg(POINTMASS)
-        .arg(STATE_ENV)
         .arg("1")
         .arg(planner)
         .current_dir(host.parent().unwrap())

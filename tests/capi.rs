@@ -62,9 +62,9 @@ fn the_c_host_runs_checkpoints_as_the_rust_api_does() {
         let out = Command::new(&host)
             .arg(&run)
             .arg(&plugin)
-            .arg(POINTMASS)
-            .arg(env_config)
             .arg("2")
+            .arg("")
+            .arg(env_config)
             .env("RAYON_NUM_THREADS", "1")
             .output()
             .unwrap();
@@ -97,6 +97,30 @@ fn the_c_host_runs_checkpoints_as_the_rust_api_does() {
         let expected: Vec<String> = expected.iter().map(|r| format!("{r:.6}")).collect();
         assert_eq!(returns, expected, "{preset}: C host vs the Rust step API");
         eprintln!("{preset}: {}", stdout.lines().last().unwrap());
+        // Given no env config, the host runs the env the checkpoint names with the config it
+        // records (rv_agent_env_config): the returns of the Rust API on that config.
+        let out = Command::new(&host)
+            .arg(&run)
+            .arg(&plugin)
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .unwrap();
+        let (stdout, stderr) = (
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+        );
+        assert!(out.status.success(), "{preset}: {stdout}{stderr}");
+        assert!(stderr.contains(POINTMASS), "{stderr}");
+        let recorded = reverie::Agent::open(&run, reverie::AgentOptions::default())
+            .unwrap()
+            .spec()
+            .env_config
+            .clone();
+        let expected = format!("{:.6}", rust_returns(&run, &recorded, 1)[0]);
+        let got = stdout
+            .lines()
+            .find_map(|l| l.strip_prefix("episode 0 return "));
+        assert_eq!(got, Some(expected.as_str()), "{preset}: {stdout}");
     }
 }
 

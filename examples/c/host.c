@@ -2,8 +2,11 @@
  * host: a C program that embeds a trained reverie agent (reverie_agent.h, -lreverie_c) and runs it
  * on an env plugin loaded with dlopen (reverie.h).
  *
- *   host <checkpoint> <env-plugin.so> <env-id> <env-config-toml> [episodes] [planner]
+ *   host <checkpoint> <env-plugin.so> [episodes] [planner] [env-config-toml]
  *
+ * The env is the one the checkpoint was trained on: the plugin's env rv_agent_env_id names,
+ * created with the config rv_agent_env_config gives (task, action repeat, image size, seed as
+ * trained), or with env-config-toml instead when given. planner "" is the checkpoint's default.
  * Per episode: reset the env and the agent, then step the agent on the env's observation and the
  * env with the agent's action until is_last; prints each episode's return, then one line
  *   episodes N return_mean R step_ms_p50 X step_ms_p99 Y
@@ -83,33 +86,37 @@ static const rv_descriptor_t *find_env(const char *path, const char *id) {
 }
 
 int main(int argc, char **argv) {
-  if (argc < 5 || argc > 7) {
-    fprintf(stderr, "usage: %s <checkpoint> <env-plugin.so> <env-id> <env-config-toml> [episodes] "
-                    "[planner]\n", argv[0]);
+  if (argc < 3 || argc > 6) {
+    fprintf(stderr, "usage: %s <checkpoint> <env-plugin.so> [episodes] [planner] "
+                    "[env-config-toml]\n", argv[0]);
     return 2;
   }
-  int episodes = argc > 5 ? atoi(argv[5]) : 1;
+  int episodes = argc > 3 ? atoi(argv[3]) : 1;
   if (episodes < 1) return die("episodes", "must be at least 1");
 
-  const rv_descriptor_t *desc = find_env(argv[2], argv[3]);
+  rv_agent_options_t options;
+  rv_agent_options_default(&options);
+  if (argc > 4 && *argv[4]) options.planner = argv[4];
+  rv_agent_t agent;
+  char err[1024];
+  if (rv_agent_open(argv[1], &options, &agent, err, sizeof err) != RV_OK) return die("open", err);
+  rv_agent_spec_t as = {.struct_size = sizeof as};
+  if (rv_agent_spec(agent, &as) != RV_OK) return die("spec", rv_agent_last_error(agent));
+  const char *env_id = rv_agent_env_id(agent);
+  const char *env_config = argc > 5 ? argv[5] : rv_agent_env_config(agent);
+  fprintf(stderr, "host: agent trained on %s for %llu frames, planner %s\n", env_id,
+          (unsigned long long)as.frames, rv_agent_planner_id(agent));
+
+  /* The env the checkpoint was trained on, from the plugin the caller gives. */
+  const rv_descriptor_t *desc = find_env(argv[2], env_id);
   if (!desc) return 1;
   const rv_env_vtable_t *env = desc->vtable;
   rv_host_t host = {.struct_size = sizeof host, .abi_version = RV_ABI_VERSION};
   rv_instance_t *inst = NULL;
-  char err[1024];
-  if (env->create(&host, argv[4], &inst, err, sizeof err) != RV_OK) return die("env create", err);
+  if (env->create(&host, env_config, &inst, err, sizeof err) != RV_OK)
+    return die("env create", err);
   rv_env_spec_t es = {.struct_size = sizeof es};
   if (env->spec(inst, &es) != RV_OK) return die("env spec", env->last_error(inst));
-
-  rv_agent_options_t options;
-  rv_agent_options_default(&options);
-  if (argc > 6) options.planner = argv[6];
-  rv_agent_t agent;
-  if (rv_agent_open(argv[1], &options, &agent, err, sizeof err) != RV_OK) return die("open", err);
-  rv_agent_spec_t as = {.struct_size = sizeof as};
-  if (rv_agent_spec(agent, &as) != RV_OK) return die("spec", rv_agent_last_error(agent));
-  fprintf(stderr, "host: agent trained on %s for %llu frames, planner %s\n", rv_agent_env_id(agent),
-          (unsigned long long)as.frames, rv_agent_planner_id(agent));
 
   /* Ask the env for exactly the observation the agent takes. */
   int pixels = as.obs_kind == RV_AGENT_OBS_PIXELS;

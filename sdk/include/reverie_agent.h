@@ -172,6 +172,12 @@ rv_status rv_agent_action_bounds(rv_agent_t h, float *low, float *high, size_t c
 // the agent, valid until rv_agent_close. NULL for an invalid handle. [any-thread]
 const char *rv_agent_env_id(rv_agent_t h);
 
+// The config TOML of the env the checkpoint was trained on, as it was trained (task, action
+// repeat, image size, seed): what to create that env with (rv_agent_env_id's plugin) to run the
+// agent on its own task. Owned by the agent, valid until rv_agent_close. NULL for an invalid
+// handle. [any-thread]
+const char *rv_agent_env_config(rv_agent_t h);
+
 // The id of the planner in use ("actor", a plugin id); owned by the agent, valid until
 // rv_agent_close. NULL for an invalid handle. [any-thread]
 const char *rv_agent_planner_id(rv_agent_t h);

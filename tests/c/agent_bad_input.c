@@ -163,6 +163,15 @@ static void state_agent_cases(const char *run) {
   const char *env = rv_agent_env_id(h), *planner = rv_agent_planner_id(h);
   truth("env_id", env && strcmp(env, "org.reverie.env.pointmass") == 0, "env id is not pointmass");
   truth("planner_id", planner && *planner, "no planner id");
+  /* The env config the checkpoint records: the tiny preset's point mass, as trained. */
+  const char *env_config = rv_agent_env_config(h);
+  truth("env_config",
+        env_config && strstr(env_config, "state = true") && strstr(env_config, "max_steps = 100"),
+        "the env config is not the tiny preset's point mass");
+  truth("env_config_stable", rv_agent_env_config(h) == env_config,
+        "the env config moved between calls");
+  truth("env_config_invalid_handle", rv_agent_env_config(0) == NULL,
+        "handle 0 has an env config");
 
   float s[6] = {0.1f, -0.2f, 0.0f, 0.0f, 0.3f, 0.3f}, a[2], a2[2];
   rv_agent_obs_t obs = {.struct_size = sizeof obs, .state = s, .state_len = 6};
@@ -235,6 +244,8 @@ static void state_agent_cases(const char *run) {
   check("step_after_close", rv_agent_step(h, &obs, a, 2), RV_ERR_INVALID_ARGUMENT, h, "was closed",
         NULL);
   truth("env_id_after_close", rv_agent_env_id(h) == NULL, "a closed agent still has an env id");
+  truth("env_config_after_close", rv_agent_env_config(h) == NULL,
+        "a closed agent still has an env config");
   check("close_twice", rv_agent_close(h), RV_ERR_INVALID_ARGUMENT, h, "was closed", NULL);
   rv_agent_t again = open_or_die(run);
   truth("reopen_new_handle", again != h, "a reused slot gave the closed handle back");

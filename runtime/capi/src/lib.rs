@@ -182,6 +182,7 @@ struct Entry {
     low: Vec<f32>,
     high: Vec<f32>,
     env_id: CString,
+    env_config: CString,
     planner_id: CString,
 }
 
@@ -473,6 +474,7 @@ impl Entry {
             low: s.action_low.clone(),
             high: s.action_high.clone(),
             env_id: to_cstring(&s.env),
+            env_config: to_cstring(&s.env_config),
             planner_id: to_cstring(&s.planner),
             error: Mutex::new(String::new()),
             cell: Mutex::new(Cell {
@@ -896,6 +898,15 @@ fn fixed_str(func: &'static str, h: RvAgentHandle, pick: fn(&Entry) -> &CString)
 #[no_mangle]
 pub extern "C" fn rv_agent_env_id(h: RvAgentHandle) -> *const c_char {
     fixed_str("rv_agent_env_id", h, |e| &e.env_id)
+}
+
+/// The config TOML of the env the checkpoint was trained on, as it was trained (task, action
+/// repeat, image size, seed): what to create that env with (rv_agent_env_id's plugin) to run the
+/// agent on its own task. Owned by the agent, valid until rv_agent_close. NULL for an invalid
+/// handle. [any-thread]
+#[no_mangle]
+pub extern "C" fn rv_agent_env_config(h: RvAgentHandle) -> *const c_char {
+    fixed_str("rv_agent_env_config", h, |e| &e.env_config)
 }
 
 /// The id of the planner in use ("actor", a plugin id); owned by the agent, valid until
