@@ -1,8 +1,9 @@
 //! The `rnd` explorer: Random Network Distillation (reference notes §7.2).
 //!
 //! Two networks of the same architecture, a copy of the world model's encoder (a CNN on frames or an
-//! ELU MLP on state vectors) followed by `Linear(E → 1536) → ReLU → Linear(1536 → 1536) → ReLU →
-//! Linear(1536 → 512)`, both initialised orthogonally (the reference's `utils.weight_init`: gain √2
+//! ELU MLP on state vectors, its widths read from the host's embedding size E) followed by
+//! `Linear(E → E) → ReLU → Linear(E → E) → ReLU → Linear(E → 512)` (E = 1536 at the reference's
+//! sizes), both initialised orthogonally (the reference's `utils.weight_init`: gain √2
 //! for convolutions, 1 for Linears, zero biases): the *target* stays frozen, the *predictor* is
 //! trained to match it on the replayed observations. Inputs are normalised per channel with the
 //! batch's statistics (batch norm without affine parameters, eps 1e-5) and clamped to [−5, 5].
@@ -39,17 +40,21 @@ pub struct RndConfig {
     /// Shape of one observation as the host passes it: `[C, H, W]` for frames (a CNN encoder) or
     /// `[D]` for state vectors (an MLP encoder). Default (empty): the shape in the host's dims.
     pub obs_shape: Vec<usize>,
-    /// CNN channels of the first layer, doubled per layer (the world model's `cnn_depth`: 48).
+    /// CNN channels of the first layer, doubled per layer. Default (0): the world model's, as the
+    /// reference copies its encoder: the depth d whose last layer gives the host's embedding,
+    /// `embed_dim = d · 2^(L−1) · h_L · w_L` (48 at the reference's sizes, 16 under `cpu`).
     pub cnn_depth: usize,
     /// CNN kernel sizes, stride 2, no padding. Default (empty): the world model's presets',
     /// `[4, 4, 4]` for frames up to 32×32, else `[4, 4, 4, 4]`.
     pub cnn_kernels: Vec<usize>,
     /// MLP encoder (state observations): ELU layers and units (the world model's: 4 × 400).
     pub mlp_layers: usize,
-    /// Units per MLP encoder layer.
+    /// Units per MLP encoder layer. Default (0): the world model's, the host's embedding size (its
+    /// MLP encoder's output is its last layer).
     pub mlp_units: usize,
-    /// Hidden widths of the head after the encoder, ReLU after each (the reference: [1536, 1536]).
-    pub head_units: Vec<usize>,
+    /// Hidden widths of the head after the encoder, ReLU after each. Default: two of the host's
+    /// embedding size, as the reference's `hidden_dim = wm.embed_dim` ([1536, 1536] at its sizes).
+    pub head_units: Option<Vec<usize>>,
     /// Output size (`rnd_rep_dim`: 512).
     pub rep_dim: usize,
     /// `rnd_scale`: multiplies the reward (1.0).
@@ -64,11 +69,11 @@ impl Default for RndConfig {
     fn default() -> Self {
         RndConfig {
             obs_shape: vec![],
-            cnn_depth: 48,
+            cnn_depth: 0,
             cnn_kernels: vec![],
             mlp_layers: 4,
-            mlp_units: 400,
-            head_units: vec![1536, 1536],
+            mlp_units: 0,
+            head_units: None,
             rep_dim: 512,
             scale: 1.0,
             double_norm: true,
@@ -177,19 +182,74 @@ fn layout(cfg: &RndConfig) -> PluginResult<Layout> {
             )))
         }
     };
-    if cfg.rep_dim == 0 || cfg.head_units.contains(&0) {
+    let head = cfg.head_units.as_deref().unwrap_or(&[]);
+    if cfg.rep_dim == 0 || head.contains(&0) {
         return Err(PluginError::config(format!(
-            "rnd config: `head_units` {:?} and `rep_dim` {} must be >= 1",
-            cfg.head_units, cfg.rep_dim
+            "rnd config: `head_units` {head:?} and `rep_dim` {} must be >= 1",
+            cfg.rep_dim
         )));
     }
     let mut inp = enc_out;
-    for (i, &u) in cfg.head_units.iter().chain([&cfg.rep_dim]).enumerate() {
+    for (i, &u) in head.iter().chain([&cfg.rep_dim]).enumerate() {
         out.push((format!("fc{i}.weight"), vec![inp, u], Some(1.0)));
         out.push((format!("fc{i}.bias"), vec![u], None));
         inp = u;
     }
     Ok(out)
+}
+
+/// Fills the sizes `cfg` leaves to the world model (`cnn_kernels` empty, `cnn_depth` or
+/// `mlp_units` 0, no `head_units`) from the host's dims, as the reference copies the world
+/// model's encoder and sizes the head by its embedding. `obs_shape` must be set.
+pub fn resolve(cfg: &mut RndConfig, dims: &RvExplorerDims) -> PluginResult<()> {
+    let embed = dims.embed_dim as usize;
+    let from_host = |key: &str| {
+        if embed == 0 {
+            Err(PluginError::config(format!(
+                "rnd config: the host gave no embedding size to take `{key}` from; set it"
+            )))
+        } else {
+            Ok(embed)
+        }
+    };
+    if let [_, h, w] = *cfg.obs_shape.as_slice() {
+        if cfg.cnn_kernels.is_empty() {
+            cfg.cnn_kernels = if h <= 32 { vec![4; 3] } else { vec![4; 4] };
+        }
+        if cfg.cnn_depth == 0 {
+            // The last layer's size per unit of depth: 2^(L−1) · h_L · w_L.
+            let (mut hh, mut ww) = (h, w);
+            for &k in &cfg.cnn_kernels {
+                if k == 0 || hh < k || ww < k {
+                    (hh, ww) = (0, 0); // layout() refuses these kernels with its own message
+                    break;
+                }
+                (hh, ww) = ((hh - k) / 2 + 1, (ww - k) / 2 + 1);
+            }
+            let per_depth = (1usize << (cfg.cnn_kernels.len() - 1)) * hh * ww;
+            cfg.cnn_depth = if per_depth == 0 {
+                1
+            } else {
+                let embed = from_host("cnn_depth")?;
+                if embed % per_depth != 0 {
+                    return Err(PluginError::config(format!(
+                        "rnd config: the world model's embedding ({embed}) is no depth of \
+                         `cnn_kernels` {:?} on {h}x{w} frames ({per_depth} per channel of \
+                         depth); set `cnn_kernels` to the world model's, or `cnn_depth`",
+                        cfg.cnn_kernels
+                    )));
+                }
+                embed / per_depth
+            };
+        }
+    } else if cfg.mlp_units == 0 && cfg.obs_shape.len() == 1 {
+        cfg.mlp_units = from_host("mlp_units")?;
+    }
+    if cfg.head_units.is_none() {
+        let e = from_host("head_units")?;
+        cfg.head_units = Some(vec![e, e]);
+    }
+    Ok(())
 }
 
 /// Parameter names and shapes of one network (predictor or target) for `cfg`; the config errors
@@ -234,7 +294,7 @@ fn build(vb: &mut Vb, cfg: &RndConfig) -> candle_core::Result<Net> {
         Encoder::Mlp(ls)
     };
     let mut head = Vec::new();
-    for i in 0..=cfg.head_units.len() {
+    for i in 0..=cfg.head_units.as_ref().map_or(0, Vec::len) {
         let s = dims_of(&format!("fc{i}.weight"));
         head.push(Linear::new(
             &mut vb.pp(&format!("fc{i}")),
@@ -433,10 +493,7 @@ impl Explorer for Rnd {
                 }
             };
         }
-        if cfg.cnn_kernels.is_empty() {
-            let small = cfg.obs_shape.get(1).is_some_and(|&h| h <= 32);
-            cfg.cnn_kernels = if small { vec![4; 3] } else { vec![4; 4] };
-        }
+        resolve(&mut cfg, dims)?;
         Rnd::new(cfg, dims.seed, device(dims)?)
     }
 

@@ -3,7 +3,7 @@
 //! layout) and 32×32 work; state round-trips; bad inputs and configs are refused.
 
 use reverie_explorer_common::testing::{descriptor, dims, with_out, Owned};
-use reverie_explorer_rnd::{batch_norm_clamp, param_shapes, Rnd, RndConfig};
+use reverie_explorer_rnd::{batch_norm_clamp, param_shapes, resolve, Rnd, RndConfig};
 use reverie_nn::norm::RunningMeanStd;
 use reverie_nn::Rng;
 use reverie_sdk::{
@@ -131,12 +131,17 @@ fn batch_norm_normalises_each_channel_and_clamps() {
 
 #[test]
 fn frames_of_64_and_32_pixels() {
-    // The reference layout: 64×64×3, depth 48, [4, 4, 4, 4] → 1536, head 1536, 1536, 512.
-    let reference = RndConfig {
+    // The reference layout: 64×64×3, depth 48, [4, 4, 4, 4] → 1536, head 1536, 1536, 512, the
+    // sizes taken from a reference world model's embedding (1536).
+    let mut reference = RndConfig {
         obs_shape: vec![3, 64, 64],
-        cnn_kernels: vec![4; 4],
         ..Default::default()
     };
+    resolve(&mut reference, &dims(32, 200, 1536, 6, 0)).unwrap();
+    assert_eq!(
+        (reference.cnn_depth, &reference.cnn_kernels[..]),
+        (48, &[4; 4][..])
+    );
     let shapes = param_shapes(&reference).unwrap();
     let get = |n: &str| shapes.iter().find(|(k, _)| k == n).unwrap().1.clone();
     assert_eq!(get("conv3.weight"), [384, 192, 4, 4]);
@@ -172,6 +177,43 @@ fn frames_of_64_and_32_pixels() {
     assert_eq!(e.status, RV_ERR_CONFIG);
     assert!(
         e.message.contains("cnn_kernels") && e.message.contains("[4, 4, 4]"),
+        "{}",
+        e.message
+    );
+}
+
+/// The networks copy the world model's encoder, whatever its depth: under the `cpu` preset (64×64
+/// frames, `cnn_depth = 16`, kernels [4, 4, 4, 4], so a 16·8·2·2 = 512 embedding) the first
+/// convolution has 16 channels, not 48, and the head is 512 wide; a state world model's MLP
+/// encoder (its embedding is its width) is copied as well. An embedding no depth of the kernels
+/// gives is refused, naming the keys to set.
+#[test]
+fn the_cnn_copies_the_world_models_depth() {
+    let mut px = dims(256, 128, 16 * 8 * 2 * 2, 6, 1);
+    (px.obs_channels, px.obs_height, px.obs_width) = (3, 64, 64);
+    let p = Rnd::create("", &px).unwrap();
+    assert_eq!(p.config().cnn_depth, 16);
+    let shape = |n: &str| p.params().get(n).unwrap().dims().to_vec();
+    assert_eq!(shape("conv0.weight"), [16, 3, 4, 4]);
+    assert_eq!(shape("conv3.weight"), [128, 64, 4, 4]);
+    assert_eq!(shape("fc0.weight"), [512, 512]);
+    assert_eq!(shape("fc1.weight"), [512, 512]);
+    assert_eq!(shape("fc2.weight"), [512, 512]);
+    // Set by hand, the depth is the config's.
+    let p = Rnd::create("cnn_depth = 8", &px).unwrap();
+    assert_eq!(p.params().get("conv0.weight").unwrap().dims(), [8, 3, 4, 4]);
+    // A state world model: 2 × 64 ELU layers (embedding 64).
+    let mut st = dims(64, 64, 64, 2, 1);
+    st.obs_state_dim = 6;
+    let p = Rnd::create("mlp_layers = 2", &st).unwrap();
+    assert_eq!(p.params().get("enc1.weight").unwrap().dims(), [64, 64]);
+    assert_eq!(p.params().get("fc0.weight").unwrap().dims(), [64, 64]);
+    // 500 is no depth of [4, 4, 4, 4] on 64×64 frames (32 per unit of depth).
+    px.embed_dim = 500;
+    let e = Rnd::create("", &px).err().unwrap();
+    assert_eq!(e.status, RV_ERR_CONFIG);
+    assert!(
+        e.message.contains("cnn_kernels") && e.message.contains("cnn_depth"),
         "{}",
         e.message
     );
