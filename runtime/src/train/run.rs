@@ -244,7 +244,8 @@ fn init_from_snapshot(
 }
 
 /// The explorer a skill agent's snapshot was pre-trained with (DIAYN, APS), restored from the
-/// snapshot: it samples skills during fine-tuning until it chooses the task's (reference notes §8).
+/// snapshot (or fresh with `finetune.init_explorer = false`, quirk Q19): it samples skills during
+/// fine-tuning until it chooses the task's (reference notes §8).
 fn skill_explorer(
     registry: &Registry,
     f: &super::config::FinetuneConfig,
@@ -284,6 +285,9 @@ fn skill_explorer(
     let config = snap.explore.map(|e| e.config).unwrap_or_default();
     let mut x = ExplorerHost::new(desc, &config, &agent.wm, seed, agent.device())
         .with_context(|| format!("creating explorer {id}"))?;
+    if !f.init_explorer {
+        return Ok(x);
+    }
     let state = checkpoint::load(&dir.join(checkpoint::STATE_FILE))?;
     if let Some(blob) = state.tensors.get("explorer_state") {
         x.load(&blob.to_vec1::<u8>()?)
@@ -1194,5 +1198,54 @@ mod tests {
             after_eval == p.save().unwrap(),
             "the planner kept a warm start from the evaluation"
         );
+    }
+
+    /// A fine-tuned APS agent regresses its skill on the snapshot's φ (the explorer restored,
+    /// quirk Q19); with `finetune.init_explorer = false` on a fresh φ, as the reference's
+    /// `init_from` leaves it. The snapshot is a pre-training checkpoint at frame 0 of another
+    /// seed, so its explorer differs from the fine-tuning run's fresh one. Loads the point-mass
+    /// env and the APS explorer from the workspace build.
+    #[test]
+    fn a_skill_agent_fine_tunes_on_the_pre_trained_explorer_unless_asked() {
+        let tmp = tempfile::tempdir().unwrap();
+        let registry = || Registry::discover_default().unwrap();
+        let mut cfg = Config::preset("tiny").unwrap();
+        cfg.train.seed = 1;
+        cfg.explore = Some(crate::train::config::ExploreConfig {
+            id: "aps".into(),
+            config: "hidden = 32".into(),
+            ..Default::default()
+        });
+        let opts = RunOptions {
+            dir: tmp.path().join("pre"),
+            progress: false,
+            device: Device::Cpu,
+        };
+        let mut pre = Trainer::new(cfg.clone(), registry(), &opts).unwrap();
+        pre.save_checkpoint().unwrap();
+        let snap = RunCheckpoints::new(&opts.dir).latest().unwrap();
+        let state = checkpoint::load(&snap.join(checkpoint::STATE_FILE)).unwrap();
+        let pretrained = state.tensors["explorer_state"].to_vec1::<u8>().unwrap();
+
+        let seed = 2 ^ 0xE8_9105E5;
+        let desc = explore::resolve(&registry(), "aps").unwrap();
+        let fresh = ExplorerHost::new(desc, "hidden = 32", &pre.agent.wm, seed, &Device::Cpu)
+            .unwrap()
+            .save()
+            .unwrap()
+            .unwrap();
+        assert!(fresh != pretrained, "the two seeds gave the same explorer");
+        for (init_explorer, want) in [(true, &pretrained), (false, &fresh)] {
+            let f = FinetuneConfig {
+                from: snap.display().to_string(),
+                init_explorer,
+                ..FinetuneConfig::default()
+            };
+            let x = skill_explorer(&registry(), &f, &pre.agent, seed).unwrap();
+            assert!(
+                x.save().unwrap().as_ref() == Some(want),
+                "init_explorer = {init_explorer}: not the expected explorer state"
+            );
+        }
     }
 }
