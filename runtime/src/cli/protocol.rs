@@ -98,7 +98,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
                 Root::new(r).init(&plan)?;
             }
             if *commands {
-                print_commands(&plan);
+                print_commands(&plan)?;
             } else {
                 print_plan(&plan, root.as_deref())?;
             }
@@ -343,30 +343,43 @@ fn print_plan(plan: &Plan, root: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn print_commands(plan: &Plan) {
-    println!(
+fn print_commands(plan: &Plan) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let mut lines = vec![format!(
         "# {} runs; ROOT is the study root, a fine-tune's --from its pre-training's snapshot",
         plan.runs.len()
-    );
+    )];
     for r in &plan.runs {
         let from = r.needs.as_ref().map_or(String::new(), |(p, f)| {
             format!(" --from ROOT/runs/{p}/snapshots/<first at or after {f}>")
         });
-        println!(
-            "reverie {} {} --run ROOT/runs/{}{from}",
-            r.stage.name(),
-            r.args
-                .iter()
-                .map(|a| if a.contains([' ', '"', '[']) {
+        let args: Vec<String> = r
+            .args
+            .iter()
+            .map(|a| {
+                if a.contains([' ', '"', '[']) {
                     format!("'{a}'")
                 } else {
                     a.clone()
-                })
-                .collect::<Vec<_>>()
-                .join(" "),
+                }
+            })
+            .collect();
+        lines.push(format!(
+            "reverie {} {} --run ROOT/runs/{}{from}",
+            r.stage.name(),
+            args.join(" "),
             r.id
-        );
+        ));
     }
+    for l in lines {
+        // A closed pipe (`| head`) ends the listing quietly.
+        match writeln!(out, "{l}") {
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+            r => r?,
+        }
+    }
+    Ok(())
 }
 
 fn print_status(root: &Root) -> Result<()> {
