@@ -33,7 +33,8 @@ fn help_lists_the_subcommands() {
         .filter_map(|l| l.split_whitespace().next())
         .collect();
     let expected = [
-        "plugins", "env", "train", "pretrain", "finetune", "plot", "agent", "bundle", "help",
+        "plugins", "env", "train", "pretrain", "finetune", "plot", "protocol", "agent", "bundle",
+        "help",
     ];
     for sub in expected {
         assert!(
