@@ -294,3 +294,198 @@ fn a_failed_pretraining_blocks_only_its_finetunes() {
         "{err}"
     );
 }
+
+/// Tiny-preset run flags shared by the analysis test's runs.
+const TINY: &[&str] = &[
+    "--preset",
+    "tiny",
+    "--env",
+    "pointmass",
+    "--quiet",
+    "--set",
+    "train.num_seed_frames=600",
+    "--set",
+    "train.batch_size=4",
+    "--set",
+    "train.batch_length=16",
+    "--set",
+    "replay.minlen=16",
+    "--set",
+    "agent.behavior.imag_horizon=5",
+];
+
+#[test]
+fn the_dynamics_discrepancy_is_zero_for_a_model_with_itself_and_needs_a_frozen_decoder() {
+    use reverie::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Model};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = |n: &str| tmp.path().join(n);
+    let run = |args: &[&str], extra: &[&str], what: &str| {
+        ok(
+            reverie()
+                .args(args)
+                .args(TINY)
+                .args(extra)
+                .output()
+                .unwrap(),
+            what,
+        )
+    };
+    let (oracle, pre, ft, drifting) = (dir("oracle"), dir("pre"), dir("ft"), dir("drifting"));
+    run(
+        &[
+            "train",
+            "--frames",
+            "1000",
+            "--run",
+            oracle.to_str().unwrap(),
+        ],
+        &[],
+        "the oracle",
+    );
+    run(
+        &[
+            "pretrain",
+            "--explorer",
+            "random",
+            "--frames",
+            "1000",
+            "--run",
+            pre.to_str().unwrap(),
+        ],
+        &["--set", "explore.snapshots=[1000]"],
+        "pre-training",
+    );
+    let snap = pre.join("snapshots/0000001000");
+    let finetune = |to: &Path, freeze: bool| {
+        run(
+            &[
+                "finetune",
+                "--from",
+                snap.to_str().unwrap(),
+                "--frames",
+                "1200",
+                "--run",
+                to.to_str().unwrap(),
+            ],
+            &[
+                "--set",
+                "train.eval_every_frames=0",
+                "--set",
+                &format!("agent.model.freeze_decoder={freeze}"),
+            ],
+            "fine-tuning",
+        )
+    };
+    finetune(&ft, true);
+    finetune(&drifting, false);
+
+    // The frozen decoder is the snapshot's, bit for bit; the encoder trained.
+    let (p, f) = (Model::open(&snap).unwrap(), Model::open(&ft).unwrap());
+    let (pp, fp) = (
+        p.dreamer.parameters().unwrap(),
+        f.dreamer.parameters().unwrap(),
+    );
+    let get = |ps: &[(String, candle_core::Tensor)], n: &str| {
+        ps.iter()
+            .find(|(k, _)| k == n)
+            .unwrap()
+            .1
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let names: Vec<&String> = pp.iter().map(|(n, _)| n).collect();
+    let dec = names.iter().find(|n| n.starts_with("decoder.")).unwrap();
+    let enc = names.iter().find(|n| n.starts_with("encoder.")).unwrap();
+    assert_eq!(
+        get(&pp, dec),
+        get(&fp, dec),
+        "{dec} changed with the decoder frozen"
+    );
+    assert_ne!(get(&pp, enc), get(&fp, enc), "{enc} did not train");
+
+    // Eq. 1 of a model with itself is 0; of the fine-tune against its snapshot, above 0.
+    let bin = PathBuf::from(env!("CARGO_BIN_EXE_reverie"));
+    let registry =
+        reverie::plugin::Registry::discover(vec![bin.parent().unwrap().to_path_buf()]).unwrap();
+    let (env, cfg) = f.cfg.env_plugin().unwrap();
+    let eps = oracle_episodes(&registry, &oracle, &env, &cfg, 2, 5).unwrap();
+    assert_eq!(eps.len(), 2);
+    assert_eq!(
+        eps[0].raw.length, 101,
+        "100 steps of the point mass and the first observation"
+    );
+    let same = dynamics_discrepancy(&f, &f, &eps, 1).unwrap();
+    assert!(same.iter().all(|&d| d == 0.0), "{same:?}");
+    let d = dynamics_discrepancy(&p, &f, &eps, 1).unwrap();
+    assert!(
+        d.iter().all(|&d| d > 0.0 && d <= std::f64::consts::LN_2),
+        "{d:?}"
+    );
+
+    // The command; a fine-tune whose decoder trained is refused with the fix.
+    let out = ok(
+        reverie()
+            .args(["protocol", "discrepancy", "--pretrained"])
+            .arg(&snap)
+            .arg("--finetuned")
+            .arg(&ft)
+            .arg("--oracle")
+            .arg(&oracle)
+            .args(["--episodes", "2"])
+            .output()
+            .unwrap(),
+        "discrepancy",
+    );
+    assert!(
+        out.contains("latent dynamics discrepancy") && out.contains("2 oracle episodes"),
+        "{out}"
+    );
+    let out = reverie()
+        .args(["protocol", "discrepancy", "--pretrained"])
+        .arg(&snap)
+        .arg("--finetuned")
+        .arg(&drifting)
+        .arg("--oracle")
+        .arg(&oracle)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("agent.model.freeze_decoder=true"),
+        "{err}"
+    );
+}
+
+#[test]
+fn correlate_reads_two_columns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = tmp.path().join("points.csv");
+    // y = 2x + 1 exactly: r = 1, p = 0.
+    std::fs::write(&csv, "task,x,y\na,1,3\nb,2,5\nc,3,7\nd,4,9\n").unwrap();
+    let out = ok(
+        reverie()
+            .args(["protocol", "correlate"])
+            .arg(&csv)
+            .args(["--x", "x", "--y", "y"])
+            .output()
+            .unwrap(),
+        "correlate",
+    );
+    assert!(
+        out.contains("Pearson r = 1.000, two-sided p = 0.000 (n = 4)"),
+        "{out}"
+    );
+    let out = reverie()
+        .args(["protocol", "correlate"])
+        .arg(&csv)
+        .args(["--x", "x", "--y", "ratio"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no column `ratio`"),
+        "{err}"
+    );
+}

@@ -77,6 +77,33 @@ pub(super) enum ProtocolCommand {
     },
     /// Where every run of a study root stands.
     Status { root: PathBuf },
+    /// The latent dynamics discrepancy (paper Eq. 1) between a snapshot and a fine-tune from it
+    /// (fine-tuned with `--set agent.model.freeze_decoder=true`), along an oracle's episodes.
+    Discrepancy {
+        /// The pre-training snapshot (or checkpoint) the fine-tune started from.
+        #[arg(long, value_name = "DIR")]
+        pretrained: PathBuf,
+        /// The fine-tuned run (its newest checkpoint) or checkpoint; its env is the task's.
+        #[arg(long, value_name = "DIR")]
+        finetuned: PathBuf,
+        /// A checkpoint that does the task (e.g. a `reverie train` run on it), served noise-free.
+        #[arg(long, value_name = "DIR")]
+        oracle: PathBuf,
+        /// Oracle episodes (the paper: 30).
+        #[arg(long, default_value_t = 30)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Pearson's r and its two-sided p-value between two columns of a CSV file (a header line,
+    /// then one row per point), e.g. discrepancy against the zero-shot / fine-tuned ratio.
+    Correlate {
+        csv: PathBuf,
+        #[arg(long)]
+        x: String,
+        #[arg(long)]
+        y: String,
+    },
     /// Normalised scores and the paper's figures from a study root's results table.
     Report {
         root: PathBuf,
@@ -213,6 +240,14 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
             Ok(())
         }
         ProtocolCommand::Status { root } => print_status(&Root::new(root)),
+        ProtocolCommand::Discrepancy {
+            pretrained,
+            finetuned,
+            oracle,
+            episodes,
+            seed,
+        } => discrepancy(cli, pretrained, finetuned, oracle, *episodes, *seed),
+        ProtocolCommand::Correlate { csv, x, y } => correlate(csv, x, y),
         ProtocolCommand::Report { root, out } => {
             let root = Root::new(root);
             let plan = root.plan()?;
@@ -415,5 +450,98 @@ fn print_status(root: &Root) -> Result<()> {
         status.len(),
         c.join(", ")
     );
+    Ok(())
+}
+
+fn discrepancy(
+    cli: &Cli,
+    pretrained: &Path,
+    finetuned: &Path,
+    oracle: &Path,
+    episodes: usize,
+    seed: u64,
+) -> Result<()> {
+    use crate::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Model};
+    use crate::protocol::scores::mean_std;
+    if episodes == 0 {
+        bail!("--episodes 0: give at least one oracle episode");
+    }
+    let pt = Model::open(pretrained)?;
+    let ft = Model::open(finetuned)?;
+    if !ft.cfg.agent.model.freeze_decoder {
+        bail!(
+            "{} was fine-tuned with its decoder training, so its latent space may have drifted \
+             from the snapshot's and the two dynamics are not comparable (paper §4.3); fine-tune \
+             with --set agent.model.freeze_decoder=true",
+            ft.file.display()
+        );
+    }
+    let (env, env_config) = ft.cfg.env_plugin()?;
+    let registry = cli.registry()?;
+    let eps = oracle_episodes(&registry, oracle, &env, &env_config, episodes, seed)?;
+    let d = dynamics_discrepancy(&pt, &ft, &eps, seed)?;
+    let returns: Vec<f64> = eps.iter().map(|e| e.ret).collect();
+    let (dm, ds) = mean_std(&d);
+    let (rm, rs) = mean_std(&returns);
+    println!(
+        "latent dynamics discrepancy of {} against {} on {} ({} oracle episodes of {}, return \
+         {rm:.1} ± {rs:.1}): {dm:.5} ± {ds:.5} nats per step (JS, mean over latent groups)",
+        ft.file.display(),
+        pt.file.display(),
+        ft.cfg.env.id,
+        eps.len(),
+        oracle.display()
+    );
+    Ok(())
+}
+
+fn correlate(csv: &Path, x: &str, y: &str) -> Result<()> {
+    let text =
+        std::fs::read_to_string(csv).with_context(|| format!("reading {}", csv.display()))?;
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let header: Vec<&str> = lines
+        .next()
+        .with_context(|| format!("{} is empty", csv.display()))?
+        .split(',')
+        .map(str::trim)
+        .collect();
+    let col = |name: &str| {
+        header.iter().position(|h| *h == name).with_context(|| {
+            format!(
+                "{} has no column `{name}` (it has {})",
+                csv.display(),
+                header.join(", ")
+            )
+        })
+    };
+    let (ix, iy) = (col(x)?, col(y)?);
+    let (mut xs, mut ys) = (Vec::new(), Vec::new());
+    for (i, l) in lines.enumerate() {
+        let f: Vec<&str> = l.split(',').map(str::trim).collect();
+        let num = |j: usize| -> Result<f64> {
+            let v = f.get(j).copied().unwrap_or("");
+            v.parse().with_context(|| {
+                format!(
+                    "{} row {}: `{v}` in column {} is not a number",
+                    csv.display(),
+                    i + 2,
+                    header[j]
+                )
+            })
+        };
+        xs.push(num(ix)?);
+        ys.push(num(iy)?);
+    }
+    match crate::protocol::scores::pearson(&xs, &ys) {
+        Some((r, p)) => println!(
+            "{x} ~ {y}: Pearson r = {r:.3}, two-sided p = {p:.3} (n = {})",
+            xs.len()
+        ),
+        None => bail!(
+            "Pearson's r needs at least 3 rows and neither column constant; {} has {} row(s)",
+            csv.display(),
+            xs.len()
+        ),
+    }
     Ok(())
 }

@@ -132,6 +132,10 @@ pub struct ModelConfig {
     /// Whether the reward loss trains the representation (`grad_heads` contains `reward`).
     /// Reference pre-training (incl. the supervised Dreamer oracle): false; fine-tuning: true.
     pub reward_grad: bool,
+    /// Keep the decoder's weights fixed (the model optimiser leaves them out): the paper's
+    /// fine-tuning for the latent dynamics discrepancy (§4.3), so that the latent space keeps its
+    /// mapping to observations and the pre-trained and fine-tuned dynamics can be compared.
+    pub freeze_decoder: bool,
     pub opt: AdamConfig,
 }
 
@@ -145,6 +149,7 @@ impl Default for ModelConfig {
             kl: KlConfig::default(),
             loss_scales: LossScales::default(),
             reward_grad: false,
+            freeze_decoder: false,
             opt: AdamConfig::with_lr(3e-4),
         }
     }

@@ -11,6 +11,7 @@
 //!   results ──report───▶ normalised scores (mean ± std, IQM with bootstrap CIs), PNG figures
 //! ```
 
+pub mod analysis;
 pub mod estimate;
 pub mod matrix;
 pub mod report;

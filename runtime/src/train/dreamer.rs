@@ -232,10 +232,12 @@ impl Dreamer {
                 .cloned()
                 .collect()
         };
-        let model_opt = Adam::new(
-            group(&["encoder.", "rssm.", "decoder.", "heads."]),
-            cfg.model.opt.clone(),
-        )?;
+        let trained: &[&str] = if cfg.model.freeze_decoder {
+            &["encoder.", "rssm.", "heads."]
+        } else {
+            &["encoder.", "rssm.", "decoder.", "heads."]
+        };
+        let model_opt = Adam::new(group(trained), cfg.model.opt.clone())?;
         let actor_opt = Adam::new(group(&["actor."]), cfg.behavior.actor_opt.clone())?;
         let critic_opt = Adam::new(group(&["critic."]), cfg.behavior.critic_opt.clone())?;
         let rn = &cfg.behavior.reward_norm;
