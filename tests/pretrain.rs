@@ -1,4 +1,4 @@
-//! Reward-free pre-training through explorer plugins, as a researcher runs it: the env's reward
+//! Pre-training through explorer plugins, as a researcher runs it: reward-free, the env's reward
 //! never reaches the agent, a C explorer pre-trains through `reverie pretrain`, and a
 //! differentiable explorer reward reaches the actor through `reward_vjp` exactly as it would
 //! in-process.
@@ -81,14 +81,24 @@ fn the_env_reward_never_reaches_the_agent() {
     let e = format!("{:#}", t.run().unwrap_err());
     assert!(e.contains("reward") && e.contains("nan_reward_env"), "{e}");
 
-    // Pre-training with a reward-giving explorer (its reward trains the actor-critic) runs to
-    // the end: every logged loss is finite and no episode return was recorded.
+    // A pre-training that records the primal task's reward for its reward head (the default,
+    // as the reference's; explore.task_reward) reads it, so it fails on it as well.
     let run = tempfile::tempdir().unwrap();
     let mut cfg = nan_env_config(600);
     cfg.explore = Some(ExploreConfig {
         id: FEATNORM.into(),
         ..Default::default()
     });
+    let mut t = trainer(cfg.clone(), plugins.path(), run.path()).unwrap();
+    let e = format!("{:#}", t.run().unwrap_err());
+    assert!(e.contains("reward") && e.contains("nan_reward_env"), "{e}");
+
+    // Reward-free pre-training (explore.task_reward = false) with a reward-giving explorer (its
+    // reward trains the actor-critic) runs to the end: every logged loss is finite and no
+    // episode return was recorded. (That the recorded task reward reaches nothing but the
+    // reward head is tested in tests/zeroshot.rs: the two settings train the same networks.)
+    let run = tempfile::tempdir().unwrap();
+    cfg.explore.as_mut().unwrap().task_reward = false;
     let mut t = trainer(cfg, plugins.path(), run.path()).unwrap();
     t.run().unwrap();
     let m = run.path().join("metrics.jsonl");
@@ -103,9 +113,9 @@ fn the_env_reward_never_reaches_the_agent() {
         assert!(s.len() >= 5, "{key}: {} records", s.len());
         assert!(s.iter().all(|p| p.1.is_finite()), "{key}: {s:?}");
     }
-    assert!(read_series(&m, "episode", "frame", "return")
-        .unwrap()
-        .is_empty());
+    for key in ["return", "task_return"] {
+        assert!(read_series(&m, "episode", "frame", key).unwrap().is_empty());
+    }
     assert!(read_series(&m, "eval", "frame", "return")
         .unwrap()
         .is_empty());

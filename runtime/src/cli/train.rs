@@ -31,7 +31,9 @@ pub(super) struct TrainArgs {
     /// Seed of everything random in the run.
     #[arg(long)]
     seed: Option<u64>,
-    /// Env frames to train for (overrides the preset; with --resume, extends the run).
+    /// Env frames to train for (overrides the preset; with --resume, extends the run). 0 on a
+    /// run that evaluates (train, finetune): evaluate once at frame 0, train nothing, and keep
+    /// that agent as the run's checkpoint — with `finetune --planner mppi`, zero-shot MPC.
     #[arg(long)]
     frames: Option<u64>,
     /// Continue the run in --run from its latest checkpoint with its stored config (flags that
@@ -56,9 +58,10 @@ pub(super) struct PretrainArgs {
     /// random) or the path of a plugin library.
     #[arg(long)]
     explorer: String,
-    /// The domain, whose primal task provides the frames (its reward is never read): walker
-    /// (walker_stand), quadruped (quadruped_walk), jaco (jaco_reach_top_left) or pointmass.
-    /// --env overrides it.
+    /// The domain, whose primal task provides the frames (its reward reaches only the reward
+    /// head, on stop-gradient features, for zero-shot planning; never with
+    /// `--set explore.task_reward=false`): walker (walker_stand), quadruped (quadruped_walk),
+    /// jaco (jaco_reach_top_left) or pointmass. --env overrides it.
     #[arg(long)]
     domain: Option<String>,
     #[command(flatten)]
@@ -86,7 +89,8 @@ pub(super) struct FinetuneArgs {
     #[arg(long)]
     init_critic: bool,
     /// Act with a planner plugin from 5k frames on and in evaluation: dyna_mpc (the paper's
-    /// hybrid), mppi, actor, or a plugin id. Default: the actor acts directly.
+    /// hybrid), mppi (no values, the snapshot's reward head from frame 0: its frame-0
+    /// evaluation is zero-shot MPC), actor, or a plugin id. Default: the actor acts directly.
     #[arg(long)]
     planner: Option<String>,
     #[command(flatten)]

@@ -130,7 +130,8 @@ pub struct Finetune {
 /// Makes `cfg` (the snapshot's config, or a preset's from scratch) a fine-tuning run of the
 /// reference's protocol: 100k frames, the actor collects the first 4k without updates, an update
 /// per 10 frames, 10 eval episodes every 10k; the reward head on the features' gradient
-/// (grad_heads [decoder, reward]), reward normaliser off, entropy scale 1e-4. Skill agents
+/// (grad_heads [decoder, reward]), reward normaliser off, entropy scale 1e-4; `mppi` plans
+/// without values from the snapshot's reward head (zero-shot MPC at frame 0). Skill agents
 /// (DIAYN, APS; reference notes §8) keep the reward head on stopped features (Q9) and APS its
 /// entropy scale 0 (Q8).
 pub fn finetune_config(mut cfg: Config, f: &Finetune) -> Config {
@@ -139,8 +140,10 @@ pub fn finetune_config(mut cfg: Config, f: &Finetune) -> Config {
         from: f.from.clone(),
         init_actor: copies_actor(&cfg.env.id, f.init_actor),
         init_critic: f.init_critic,
-        // MPPI plans on the reward head alone (the zero-shot setting).
+        // MPPI plans on the reward head alone, the snapshot's from frame 0 (the zero-shot
+        // setting, paper §4.1: its frame-0 evaluation is zero-shot MPC).
         planner_value: f.planner != "mppi",
+        init_reward: f.planner == "mppi" && !f.from.is_empty(),
         planner: f.planner.clone(),
         ..Default::default()
     });
@@ -194,6 +197,8 @@ mod tests {
         assert!(f.explore.is_none());
         let ft = f.finetune.as_ref().unwrap();
         assert!(!ft.planner_value && ft.init_actor && !ft.init_critic);
+        // From scratch there is no reward head to copy.
+        assert!(!ft.init_reward);
         assert_eq!(
             (f.train.num_train_frames, f.train.num_seed_frames),
             (100_000, 4000)

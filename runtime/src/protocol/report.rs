@@ -3,6 +3,9 @@
 //! normalised scores with stratified-bootstrap 95% intervals (tasks the strata, as rliable does),
 //! and the paper's figures as PNG: the aggregate scores of each method (Figure 1) and normalised
 //! score against pre-training frames (Figure 3), plus each task's eval curves with seeds shaded.
+//! Fine-tunes that plan with `mppi` also get Figure 6's comparison: the zero-shot return (the
+//! evaluation at frame 0, MPPI on the snapshot's reward head before any update) beside the
+//! fine-tuned one (the final evaluation), per task.
 //!
 //! A method is a fine-tuning condition with its explorer and snapshot
 //! (`lbs@100000 snapshot-dyna_mpc`; `scratch-actor` from scratch).
@@ -16,7 +19,9 @@ use anyhow::{bail, Result};
 use super::matrix::Matrix;
 use super::results::Row;
 use super::scores::{iqm, mean_std, reference, stratified_bootstrap, Normaliser};
-use crate::train::report::{plot_intervals, plot_panels, Interval, Series};
+use crate::train::report::{
+    plot_groups, plot_intervals, plot_panels, GroupSeries, Interval, Series,
+};
 
 /// Bootstrap replicates of each interval.
 const REPS: usize = 2000;
@@ -232,6 +237,9 @@ pub fn write(matrix: &Matrix, rows: &[Row], out: &Path) -> Result<Written> {
             figures.push(p);
         }
     }
+    if let Some(p) = zero_shot_section(rows, &mut md, out, name)? {
+        figures.push(p);
+    }
     for task in &tasks {
         let p = out.join(format!("curves_{task}.png"));
         curves_figure(rows, task, &p)?;
@@ -245,6 +253,120 @@ pub fn write(matrix: &Matrix, rows: &[Row], out: &Path) -> Result<Written> {
     let markdown = out.join("report.md");
     crate::files::atomic_write(&markdown, md.as_bytes())?;
     Ok(Written { markdown, figures })
+}
+
+/// The planner whose fine-tunes' frame-0 evaluations are zero-shot MPC (paper §4.1, Figure 6).
+const ZERO_SHOT_PLANNER: &str = "mppi";
+
+/// Zero-shot returns and fine-tuned returns over seeds.
+type ZeroShotPair = (Vec<f64>, Vec<f64>);
+
+/// (task, method) → its [`ZeroShotPair`].
+type ZeroShot = BTreeMap<(String, String), ZeroShotPair>;
+
+/// The `mppi` fine-tunes' returns: the evaluation at frame 0 (zero-shot: the snapshot's reward
+/// head, no update yet) and the final evaluation after frame 0 (fine-tuned). A run of 0 frames
+/// gives only the first.
+fn zero_shot_returns(rows: &[Row]) -> ZeroShot {
+    let mut out = ZeroShot::new();
+    for r in rows
+        .iter()
+        .filter(|r| r.stage == "finetune" && r.cell.planner == ZERO_SHOT_PLANNER)
+    {
+        let e = out.entry((r.cell.task.clone(), method(r))).or_default();
+        if let Some(&(0, v)) = r.evals.first() {
+            e.0.push(v);
+        }
+        if let Some(&(f, v)) = r.evals.last() {
+            if f > 0 {
+                e.1.push(v);
+            }
+        }
+    }
+    out.retain(|_, (z, f)| !z.is_empty() || !f.is_empty());
+    out
+}
+
+/// Figure 6's table and `zeroshot.png` (mean ± std over seeds), when the table has `mppi`
+/// fine-tunes.
+fn zero_shot_section(
+    rows: &[Row],
+    md: &mut String,
+    out: &Path,
+    name: &str,
+) -> Result<Option<PathBuf>> {
+    let zs = zero_shot_returns(rows);
+    if zs.is_empty() {
+        return Ok(None);
+    }
+    writeln!(
+        md,
+        "
+## Zero-shot vs fine-tuned MPC (mean ± std over seeds)
+
+The paper's Figure 6:          fine-tunes planning with `{ZERO_SHOT_PLANNER}` on the snapshot's reward head (fitted          to the primal task's reward during pre-training, on stop-gradient features) without          values. Zero-shot: the evaluation at frame 0, before any update; fine-tuned: the final          evaluation.
+"
+    )?;
+    writeln!(
+        md,
+        "| task | method | zero-shot return | seeds | fine-tuned return | seeds |"
+    )?;
+    writeln!(md, "|---|---|---|---|---|---|")?;
+    let cell = |v: &[f64]| {
+        if v.is_empty() {
+            "–".to_string()
+        } else {
+            let (m, sd) = mean_std(v);
+            format!("{m:.1} ± {sd:.1}")
+        }
+    };
+    for ((task, m), (z, f)) in &zs {
+        writeln!(
+            md,
+            "| {task} | {m} | {} | {} | {} | {} |",
+            cell(z),
+            z.len(),
+            cell(f),
+            f.len()
+        )?;
+    }
+    // A group per task and method, two series: zero-shot and fine-tuned.
+    let groups: Vec<String> = zs
+        .keys()
+        .map(|(t, m)| {
+            let methods = zs.keys().filter(|k| &k.0 == t).count();
+            if methods > 1 {
+                format!("{t} {m}")
+            } else {
+                t.clone()
+            }
+        })
+        .collect();
+    let series = |label: &str, pick: fn(&ZeroShotPair) -> &Vec<f64>| GroupSeries {
+        label: label.into(),
+        values: zs
+            .values()
+            .map(|v| {
+                let v = pick(v);
+                (!v.is_empty()).then(|| {
+                    let (m, sd) = mean_std(v);
+                    (m, m - sd, m + sd)
+                })
+            })
+            .collect(),
+    };
+    let p = out.join("zeroshot.png");
+    plot_groups(
+        &p,
+        &format!("{name}: {ZERO_SHOT_PLANNER} zero-shot vs fine-tuned (mean ± std over seeds)"),
+        "eval return",
+        &groups,
+        &[
+            series("zero-shot (frame 0)", |v| &v.0),
+            series("fine-tuned (final)", |v| &v.1),
+        ],
+    )?;
+    Ok(Some(p))
 }
 
 /// A task's domain: URLB's, the matrix's declaration, else the task's name.
@@ -436,5 +558,54 @@ mod tests {
             .iter()
             .any(|f| f.ends_with("aggregate_dreamer.png")));
         assert!(write(&m, &[], dir.path()).is_err());
+        // No `mppi` fine-tune, no zero-shot section.
+        assert!(!md.contains("Zero-shot"), "{md}");
+        assert!(!w.figures.iter().any(|f| f.ends_with("zeroshot.png")));
+    }
+
+    /// Figure 6's numbers: per task the frame-0 evaluations of the `mppi` fine-tunes (zero-shot)
+    /// and their final evaluations (fine-tuned), mean ± std over seeds; a 0-frame run counts
+    /// only as zero-shot; other planners are left out.
+    #[test]
+    fn the_report_compares_zero_shot_and_fine_tuned_mpc() {
+        let mppi = |task: &str, seed: u64, evals: Vec<(u64, f64)>| {
+            let mut r = row(task, "snapshot-mppi", "p2e", seed, 0.0);
+            r.cell.planner = "mppi".into();
+            r.evals = evals;
+            r
+        };
+        let mut rows: Vec<Row> = [(1, 10.0, 100.0), (2, 20.0, 200.0), (3, 30.0, 300.0)]
+            .iter()
+            .map(|&(s, zs, ft)| mppi("walker_stand", s, vec![(0, zs), (500, 50.0), (1000, ft)]))
+            .collect();
+        rows.push(mppi("walker_stand", 4, vec![(0, 40.0)]));
+        rows.push(mppi("walker_run", 1, vec![(0, 5.0), (1000, 7.0)]));
+        rows.push(row("walker_stand", "snapshot-actor", "p2e", 1, 900.0));
+        let dir = tempfile::tempdir().unwrap();
+        let m = Matrix::parse("seeds = [1, 2, 3]\ntasks = [\"walker_stand\"]").unwrap();
+        let w = write(&m, &rows, dir.path()).unwrap();
+        let md = std::fs::read_to_string(&w.markdown).unwrap();
+        // Zero-shot 10, 20, 30, 40: 25.0 ± 12.9; fine-tuned 100, 200, 300: 200.0 ± 100.0.
+        assert!(
+            md.contains(
+                "| walker_stand | p2e@50000 snapshot-mppi | 25.0 ± 12.9 | 4 | 200.0 ± 100.0 | 3 |"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains("| walker_run | p2e@50000 snapshot-mppi | 5.0 ± 0.0 | 1 | 7.0 ± 0.0 | 1 |"),
+            "{md}"
+        );
+        let section = md
+            .split("## Zero-shot")
+            .nth(1)
+            .unwrap()
+            .split("\n## ")
+            .next()
+            .unwrap();
+        assert!(!section.contains("snapshot-actor"), "{section}");
+        let png = dir.path().join("zeroshot.png");
+        assert!(w.figures.contains(&png), "{:?}", w.figures);
+        assert!(std::fs::metadata(&png).unwrap().len() > 1000);
     }
 }

@@ -97,8 +97,9 @@ impl Default for EnvConfig {
     }
 }
 
-/// Reward-free pre-training with an explorer plugin. A config with this section is a
-/// pre-training run: the env's reward never reaches the agent, the explorer's does.
+/// Pre-training with an explorer plugin. A config with this section is a pre-training run: the
+/// explorer's reward trains the behaviour; the env's (the primal task's) reward reaches only the
+/// reward head, on stop-gradient features, when `task_reward` is on, and nothing at all otherwise.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ExploreConfig {
@@ -112,6 +113,14 @@ pub struct ExploreConfig {
     /// A skill explorer's context is drawn at every episode start and every this many agent
     /// steps (the reference's `update_skill_every_step`, 50).
     pub context_every_steps: u64,
+    /// Record the env's reward (the primal task's) in replay and fit the reward head to it on
+    /// stop-gradient features, as the reference's pre-training does (reference notes §4.1): a
+    /// reward predictor for zero-shot planning, which never shapes the representation and which
+    /// neither the explorer nor the actor-critic reads (they learn from the explorer's reward).
+    /// A relabelling explorer (ICM, RND) still overwrites the replayed rewards before the head
+    /// sees them, as in the reference. False: reward-free, the env's reward is never read
+    /// (`Env::step_reward_free`) and replay stores 0.
+    pub task_reward: bool,
 }
 
 impl Default for ExploreConfig {
@@ -121,6 +130,7 @@ impl Default for ExploreConfig {
             config: String::new(),
             snapshots: vec![],
             context_every_steps: 50,
+            task_reward: true,
         }
     }
 }
@@ -142,6 +152,11 @@ pub struct FinetuneConfig {
     /// `init_from` copies only the world model and the actor-critic), so APS regresses on an
     /// untrained φ.
     pub init_explorer: bool,
+    /// Copy the snapshot's reward head too (the primal task's reward predictor of a pre-training
+    /// with `explore.task_reward`), so the planner scores with it from frame 0: zero-shot MPC
+    /// (paper §4.1, Figure 6). Refused for a snapshot whose head did not learn this run's task
+    /// reward. The protocol sets it for `mppi`; the reference's fine-tuning starts the head fresh.
+    pub init_reward: bool,
     /// The planner that acts from `mpc_from_frames` on (and in evaluation): a plugin id or a
     /// short name (`dyna_mpc`, `mppi`, `actor`); empty: the actor acts directly.
     pub planner: String,
@@ -171,6 +186,7 @@ impl Default for FinetuneConfig {
             init_actor: true,
             init_critic: false,
             init_explorer: true,
+            init_reward: false,
             planner: String::new(),
             planner_config: String::new(),
             planner_value: true,
@@ -579,7 +595,16 @@ impl Config {
         let mut c = Checks(None);
         let inf = f64::INFINITY;
         let t = &self.train;
-        c.at_least("train.num_train_frames", t.num_train_frames, 1);
+        // 0 frames: evaluate once at frame 0 and stop (a zero-shot evaluation), which needs an
+        // evaluation; pre-training never evaluates.
+        if self.explore.is_some() || t.eval_every_frames == 0 {
+            let why = if self.explore.is_some() {
+                "must be at least 1 (a pre-training never evaluates, so 0 frames would do nothing)"
+            } else {
+                "must be at least 1, or 0 with train.eval_every_frames > 0 (evaluate only)"
+            };
+            c.that(t.num_train_frames >= 1, "train.num_train_frames", 0, why);
+        }
         c.at_least("train.train_every_frames", t.train_every_frames, 1);
         c.size("train.batch_size", t.batch_size, 1, MAX_BATCH);
         c.size("train.batch_length", t.batch_length, 2, MAX_BATCH);
@@ -684,6 +709,14 @@ impl Config {
         c.adam("agent.behavior.critic_opt", &b.critic_opt);
         if let Some(e) = &self.explore {
             c.at_least("explore.context_every_steps", e.context_every_steps, 1);
+            // The task's reward must not shape the representation (stop-gradient features).
+            c.that(
+                !(e.task_reward && m.reward_grad),
+                "agent.model.reward_grad",
+                true,
+                "must be false in a pre-training with explore.task_reward (the task's reward \
+                 trains the reward head on stop-gradient features only)",
+            );
         }
         if let Some(f) = &self.finetune {
             c.at_least("finetune.skill_every_steps", f.skill_every_steps, 1);
@@ -703,6 +736,13 @@ mod validate_tests {
         for (name, _) in PRESETS {
             Config::preset(name).unwrap().validate().unwrap();
         }
+        // 0 frames evaluate only; a reward-free pre-training may train the head on the features.
+        let c = "[train]\nnum_train_frames = 0\n[finetune]\nplanner = \"mppi\"";
+        Config::from_toml(c).unwrap().validate().unwrap();
+        let c = "[agent.model]\nreward_grad = true\n[explore]\nid = \"lbs\"\ntask_reward = false";
+        Config::from_toml(c).unwrap().validate().unwrap();
+        assert!(ExploreConfig::default().task_reward, "on by default");
+        assert!(!FinetuneConfig::default().init_reward);
     }
 
     #[test]
@@ -772,6 +812,21 @@ mod validate_tests {
                 "[replay]\ncapacity = 10",
                 "replay.capacity = 10",
                 "one sequence",
+            ),
+            (
+                "[train]\nnum_train_frames = 0\neval_every_frames = 0",
+                "train.num_train_frames = 0",
+                "eval_every_frames > 0 (evaluate only)",
+            ),
+            (
+                "[train]\nnum_train_frames = 0\n[explore]\nid = \"lbs\"",
+                "train.num_train_frames = 0",
+                "never evaluates",
+            ),
+            (
+                "[agent.model]\nreward_grad = true\n[explore]\nid = \"lbs\"",
+                "agent.model.reward_grad = true",
+                "stop-gradient features only",
             ),
         ];
         for (toml, named, range) in cases {

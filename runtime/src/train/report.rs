@@ -1,5 +1,6 @@
-//! PNG output: learning curves (`reverie plot`), interval charts of aggregate scores (`reverie
-//! protocol report`) and Dreamer-style open-loop prediction strips.
+//! PNG output: learning curves (`reverie plot`), interval charts of aggregate scores and grouped
+//! points with error bars (`reverie protocol report`), and Dreamer-style open-loop prediction
+//! strips.
 //!
 //! Text needs a TrueType font: `REVERIE_FONT` names one, else DejaVu Sans / Liberation Sans are
 //! looked up at their usual Linux paths; without any font the images are drawn without text.
@@ -236,6 +237,115 @@ pub fn plot_intervals(path: &Path, title: &str, panels: &[(String, Vec<Interval>
                 .draw_series(std::iter::once(Circle::new((r.value, y), 5, c.filled())))
                 .map_err(|e| anyhow!("{e}"))?;
         }
+    }
+    root.present().map_err(|e| anyhow!("{e}"))?;
+    Ok(())
+}
+
+/// One series of a grouped chart: per group its point estimate and spread (value, low, high),
+/// or `None` where the group has no measurement.
+pub struct GroupSeries {
+    pub label: String,
+    pub values: Vec<Option<(f64, f64, f64)>>,
+}
+
+/// Draws grouped points with error bars into one PNG: a group per x position (named by
+/// `groups`), each series a colour offset within the group, `y_desc` on the y axis, a legend.
+pub fn plot_groups(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    groups: &[String],
+    series: &[GroupSeries],
+) -> Result<()> {
+    let text = font_available();
+    let w = (260 + 170 * groups.len() as u32).max(640);
+    let root = BitMapBackend::new(path, (w, 460)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    let root = if text {
+        root.titled(title, ("sans-serif", 20))
+            .map_err(|e| anyhow!("{e}"))?
+    } else {
+        root
+    };
+    let (y0, y1) = series
+        .iter()
+        .flat_map(|s| s.values.iter().flatten())
+        .filter(|v| v.1.is_finite() && v.2.is_finite())
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v.1), b.max(v.2)));
+    if y0 > y1 {
+        anyhow::bail!("no finite value to draw into {}", path.display());
+    }
+    let pad = ((y1 - y0) * 0.08).max(1e-3);
+    // Headroom for the legend, a line per series.
+    let top = if text {
+        (y1 - y0).max(1e-3) * (0.1 + 0.1 * series.len() as f64)
+    } else {
+        pad
+    };
+    let n = groups.len().max(1);
+    let mut chart = ChartBuilder::on(&root);
+    chart.margin(12);
+    if text {
+        chart.x_label_area_size(40).y_label_area_size(60);
+    }
+    let mut chart = chart
+        .build_cartesian_2d(-0.5..(n as f64 - 0.5), (y0 - pad)..(y1 + top))
+        .map_err(|e| anyhow!("{e}"))?;
+    let fmt = |x: &f64| {
+        let i = x.round();
+        if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < groups.len() {
+            groups[i as usize].clone()
+        } else {
+            String::new()
+        }
+    };
+    let mut mesh = chart.configure_mesh();
+    if text {
+        mesh.x_labels(2 * n + 1)
+            .x_label_formatter(&fmt)
+            .disable_x_mesh()
+            .y_desc(y_desc);
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw().map_err(|e| anyhow!("{e}"))?;
+    let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
+    let k = series.len().max(1) as f64;
+    for (j, s) in series.iter().enumerate() {
+        let c = colours[j % colours.len()];
+        let dx = (j as f64 - (k - 1.0) / 2.0) * 0.5 / k;
+        let at: Vec<(f64, (f64, f64, f64))> = s
+            .values
+            .iter()
+            .enumerate()
+            .filter_map(|(i, v)| Some((i as f64 + dx, (*v)?)))
+            .collect();
+        chart
+            .draw_series(at.iter().map(|&(x, (_, lo, hi))| {
+                PathElement::new(vec![(x, lo), (x, hi)], c.stroke_width(2))
+            }))
+            .map_err(|e| anyhow!("{e}"))?;
+        let drawn = chart
+            .draw_series(
+                at.iter()
+                    .map(|&(x, (v, _, _))| Circle::new((x, v), 6, c.filled())),
+            )
+            .map_err(|e| anyhow!("{e}"))?;
+        if text {
+            drawn
+                .label(s.label.as_str())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 5, c.filled()));
+        }
+    }
+    if text {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(|e| anyhow!("{e}"))?;
     }
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())

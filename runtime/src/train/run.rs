@@ -1,9 +1,11 @@
 //! The training loop, one for every phase (reference notes §4.1): seed frames of uniform actions,
 //! one update every `train_every_frames`, checkpoints with exact resume. The phase is data
 //! ([`Phase`]): **supervised** training learns the env's reward and evaluates the actor mean
-//! every `eval_every_frames`; **pre-training** (a config with `[explore]`) never reads the env's
-//! reward, takes its rewards from an explorer plugin (`train::explore`), keeps snapshots at the
-//! configured frames and does not evaluate (as the reference, whose pre-training eval is a no-op).
+//! every `eval_every_frames`; **pre-training** (a config with `[explore]`) takes its rewards from
+//! an explorer plugin (`train::explore`), reads the env's (primal task's) reward only into replay
+//! for the reward head on stop-gradient features (`explore.task_reward`, the reference's), keeps
+//! snapshots at the configured frames and does not evaluate (as the reference, whose
+//! pre-training eval is a no-op). A run of 0 frames evaluates once at frame 0 and stops.
 //!
 //! Decisions against the reference, each deliberate:
 //! * Q3 (seed actions U(−A, A)): not reproduced. The env ABI rejects actions outside [−1, 1], so
@@ -43,8 +45,9 @@ use crate::replay::{Episode, RawBatch, Replay, ReplaySpec};
 pub enum Phase {
     /// The env's reward trains the reward head; the actor-critic learns from the head.
     Supervised,
-    /// Reward-free: the explorer's reward (relabelled replay or imagined states); with
-    /// `RV_CAP_RANDOM_ACTIONS` uniform actions and only the world model learns.
+    /// The explorer's reward (relabelled replay or imagined states) trains the behaviour; with
+    /// `RV_CAP_RANDOM_ACTIONS` uniform actions and only the world model learns. The env's
+    /// reward, with `explore.task_reward`, reaches only the reward head (stop-gradient).
     Pretrain(Box<ExplorerHost>),
     /// On the env's reward from a snapshot (or from scratch): the actor, copied or fresh, acts
     /// from the first frame; updates start after the seed frames (no random seed phase). A skill
@@ -159,10 +162,10 @@ fn obs_space(cfg: &Config, env: &Env) -> Result<ObsSpace> {
     })
 }
 
-/// Copies a snapshot's encoder, RSSM and decoder (and its actor, critics as `f` says) into a
-/// fine-tuning learner (reference notes §9), after checking that the snapshot fits: the same
-/// domain, observation and action size, and world-model shape. The reward head, optimisers and
-/// replay stay fresh.
+/// Copies a snapshot's encoder, RSSM and decoder (and its actor, critics and reward head as `f`
+/// says) into a fine-tuning learner (reference notes §9), after checking that the snapshot fits:
+/// the same domain, observation and action size, and world-model shape, and for the reward head
+/// a head fitted to this run's task reward. Optimisers and replay stay fresh.
 fn init_from_snapshot(
     agent: &mut Dreamer,
     cfg: &Config,
@@ -237,9 +240,68 @@ fn init_from_snapshot(
     if f.init_critic {
         modules.extend(["critic.", "critic_slow."]);
     }
+    if f.init_reward {
+        check_reward_head(&md, &snap, cfg, &name.to_string())?;
+        modules.push("heads.reward.");
+    }
     agent
         .init_from(&loaded.tensors, &modules)
         .with_context(|| format!("copying {modules:?} from snapshot {name}"))?;
+    Ok(())
+}
+
+/// What a checkpoint's reward head learned (its agent metadata `reward_head`): the env's task
+/// reward, an explorer's relabelled reward, or nothing (a reward-free pre-training).
+fn reward_head_kind(phase: &Phase, cfg: &Config) -> &'static str {
+    match phase {
+        Phase::Pretrain(x) if x.relabels() => "explorer",
+        Phase::Pretrain(_) if !cfg.explore.as_ref().is_some_and(|e| e.task_reward) => "none",
+        _ => "task",
+    }
+}
+
+/// Refuses to copy a snapshot's reward head unless it learned this run's task reward: the
+/// snapshot's `reward_head` is `task` and its env (the primal task of a pre-training) is this
+/// run's.
+fn check_reward_head(
+    md: &std::collections::HashMap<String, String>,
+    snap: &Config,
+    cfg: &Config,
+    name: &str,
+) -> Result<()> {
+    let fix = "or fine-tune with a fresh reward head (--set finetune.init_reward=false)";
+    match md.get("reward_head").map(String::as_str) {
+        Some("task") => {}
+        Some("explorer") => bail!(
+            "snapshot {name}'s reward head learned its explorer's relabelled reward, not the \
+             task's, so it cannot plan zero-shot: pre-train with an explorer that does not \
+             relabel (p2e, lbs, apt, ...) {fix}"
+        ),
+        _ => bail!(
+            "snapshot {name}'s reward head learned no task reward (a reward-free pre-training, \
+             or one written before explore.task_reward): pre-train with explore.task_reward = \
+             true {fix}"
+        ),
+    }
+    // The env plugin and its config (the task and, say, the point mass's reward width) but the
+    // seed, however the id was spelled (`pointmass`, a plugin id).
+    let task = |c: &Config| -> Result<(String, toml::Table)> {
+        let (id, table) = c.env_plugin()?;
+        let mut table: toml::Table = toml::from_str(&table)?;
+        table.remove("seed");
+        Ok((id, table))
+    };
+    if task(snap)? != task(cfg)? {
+        bail!(
+            "snapshot {name}'s reward head predicts the reward of its pre-training env {} \
+             (config {:?}), not of this run's {} ({:?}): fine-tune on the snapshot's env and \
+             task for zero-shot planning with it, {fix}",
+            snap.env.id,
+            snap.env.config,
+            cfg.env.id,
+            cfg.env.config
+        );
+    }
     Ok(())
 }
 
@@ -537,6 +599,10 @@ impl Trainer {
             self.frames(),
         )?;
         let md = &mut agent.metadata;
+        md.insert(
+            "reward_head".into(),
+            reward_head_kind(&self.phase, &self.cfg).into(),
+        );
         let (mut tensors, counters) = self.agent.training_state()?;
         if let Ok(blob) = self.env.save() {
             let n = blob.len();
@@ -906,9 +972,17 @@ impl Trainer {
         Ok(())
     }
 
-    /// Whether the env's reward may be read at all (not in reward-free pre-training).
-    fn reward_free(&self) -> bool {
+    /// Whether this is a pre-training run (no evaluation, no task return on the progress line).
+    fn pretraining(&self) -> bool {
         matches!(self.phase, Phase::Pretrain(_))
+    }
+
+    /// Whether the env's reward may not be read at all: a pre-training without
+    /// `explore.task_reward`. With it, the reward reaches replay and so only the reward head
+    /// (stop-gradient features): the explorer is never handed it, and the actor-critic learns
+    /// from the explorer's reward (`update`).
+    fn reward_free(&self) -> bool {
+        self.pretraining() && !self.cfg.explore.as_ref().is_some_and(|e| e.task_reward)
     }
 
     /// Uniform actions after the seed frames too (the random explorer).
@@ -944,7 +1018,7 @@ impl Trainer {
             0.0
         };
         let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.1}"));
-        let rewards = if self.reward_free() {
+        let rewards = if self.pretraining() {
             let r = self
                 .last_intrinsic
                 .map_or("-".to_string(), |v| format!("{v:.3}"));
@@ -1025,8 +1099,20 @@ impl Trainer {
             (None, Some(f)) => f.skill_every_steps.max(1),
             (None, None) => 1,
         };
-        let evaluates = tc.eval_every_frames > 0 && !self.reward_free();
+        let evaluates = tc.eval_every_frames > 0 && !self.pretraining();
         self.metrics.write_compute(self.frames(), &self.compute())?;
+        if tc.num_train_frames == 0 {
+            // Evaluate only (a zero-shot evaluation of a snapshot): the frame-0 evaluation, then
+            // a checkpoint of the untrained agent; no env step, no update.
+            if evaluates && self.frames() >= self.st.next_eval_frame {
+                self.write_eval()?;
+                self.st.next_eval_frame += tc.eval_every_frames;
+            }
+            if !Self::has_checkpoint(&self.dir) {
+                self.save_checkpoint()?;
+            }
+            return Ok(());
+        }
         loop {
             // Episode start.
             self.env.reset(&mut obs)?;
@@ -1122,9 +1208,12 @@ impl Trainer {
             let mut f = BTreeMap::new();
             f.insert("frame".into(), self.frames() as f64);
             f.insert("episode".into(), self.st.episodes as f64);
-            if !self.reward_free() {
+            if !self.pretraining() {
                 self.st.last_return = Some(ret);
                 f.insert("return".into(), ret);
+            } else if !self.reward_free() {
+                // The primal task's return of the exploring agent (what the reward head fits).
+                f.insert("task_return".into(), ret);
             }
             f.insert("length".into(), (ep.len() - 1) as f64);
             f.insert("wall_s".into(), self.st.elapsed_secs);
