@@ -315,7 +315,7 @@ const TINY: &[&str] = &[
 ];
 
 #[test]
-fn the_dynamics_discrepancy_is_zero_for_a_model_with_itself_and_needs_a_frozen_decoder() {
+fn oracle_analyses_discrepancy_and_intrinsic_rewards() {
     use reverie::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Model};
     let tmp = tempfile::tempdir().unwrap();
     let dir = |n: &str| tmp.path().join(n);
@@ -456,6 +456,67 @@ fn the_dynamics_discrepancy_is_zero_for_a_model_with_itself_and_needs_a_frozen_d
         !out.status.success() && err.contains("agent.model.freeze_decoder=true"),
         "{err}"
     );
+
+    // Intrinsic rewards of oracle episodes (Table 1): a relabelling explorer (ICM) and a scoring
+    // one (Plan2Explore), each restored from its snapshot; the same seed gives the same numbers.
+    for explorer in ["icm", "p2e"] {
+        let pre = dir(&format!("pre-{explorer}"));
+        run(
+            &[
+                "pretrain",
+                "--explorer",
+                explorer,
+                "--frames",
+                "1000",
+                "--run",
+                pre.to_str().unwrap(),
+            ],
+            &["--set", "explore.snapshots=[1000]"],
+            "pre-training",
+        );
+        let snap = pre.join("snapshots/0000001000");
+        let intrinsic = || {
+            ok(
+                reverie()
+                    .args(["protocol", "intrinsic", "--snapshot"])
+                    .arg(&snap)
+                    .arg("--oracle")
+                    .arg(&oracle)
+                    .args(["--episodes", "2", "--seed", "3"])
+                    .output()
+                    .unwrap(),
+                "intrinsic",
+            )
+        };
+        let a = intrinsic();
+        assert!(
+            a.contains(&format!(
+                "intrinsic reward of org.reverie.explorer.{explorer}"
+            )) && a.contains("2 oracle episodes"),
+            "{a}"
+        );
+        let value: f64 = a
+            .rsplit("): ")
+            .next()
+            .and_then(|v| v.split(' ').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no mean in {a}"));
+        assert!(value.is_finite() && value != 0.0, "{a}");
+        assert_eq!(intrinsic(), a, "the same seed gave other rewards");
+    }
+    // The random explorer's reward is zero everywhere.
+    let out = ok(
+        reverie()
+            .args(["protocol", "intrinsic", "--snapshot"])
+            .arg(&snap)
+            .arg("--oracle")
+            .arg(&oracle)
+            .args(["--episodes", "1"])
+            .output()
+            .unwrap(),
+        "intrinsic of the random explorer",
+    );
+    assert!(out.contains("): 0.000000e0 ± 0.000000e0 per step"), "{out}");
 }
 
 #[test]

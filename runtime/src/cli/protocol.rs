@@ -95,6 +95,20 @@ pub(super) enum ProtocolCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// The intrinsic reward a pre-training snapshot's explorer gives an oracle's episodes (paper
+    /// Table 1: correlated with fine-tuned performance across tasks by `correlate`).
+    Intrinsic {
+        /// The pre-training snapshot (its world model and its explorer's state).
+        #[arg(long, value_name = "DIR")]
+        snapshot: PathBuf,
+        /// A checkpoint that does the task, served noise-free on its own env and task.
+        #[arg(long, value_name = "DIR")]
+        oracle: PathBuf,
+        #[arg(long, default_value_t = 30)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Pearson's r and its two-sided p-value between two columns of a CSV file (a header line,
     /// then one row per point), e.g. discrepancy against the zero-shot / fine-tuned ratio.
     Correlate {
@@ -247,6 +261,12 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
             episodes,
             seed,
         } => discrepancy(cli, pretrained, finetuned, oracle, *episodes, *seed),
+        ProtocolCommand::Intrinsic {
+            snapshot,
+            oracle,
+            episodes,
+            seed,
+        } => intrinsic(cli, snapshot, oracle, *episodes, *seed),
         ProtocolCommand::Correlate { csv, x, y } => correlate(csv, x, y),
         ProtocolCommand::Report { root, out } => {
             let root = Root::new(root);
@@ -489,6 +509,31 @@ fn discrepancy(
         ft.file.display(),
         pt.file.display(),
         ft.cfg.env.id,
+        eps.len(),
+        oracle.display()
+    );
+    Ok(())
+}
+
+fn intrinsic(cli: &Cli, snapshot: &Path, oracle: &Path, episodes: usize, seed: u64) -> Result<()> {
+    use crate::protocol::analysis::{intrinsic_rewards, oracle_episodes, Model};
+    use crate::protocol::scores::mean_std;
+    if episodes == 0 {
+        bail!("--episodes 0: give at least one oracle episode");
+    }
+    let pt = Model::open(snapshot)?;
+    let registry = cli.registry()?;
+    // The oracle's own env and task (its checkpoint's config).
+    let (env, env_config) = Model::open(oracle)?.cfg.env_plugin()?;
+    let eps = oracle_episodes(&registry, oracle, &env, &env_config, episodes, seed)?;
+    let (id, r) = intrinsic_rewards(&registry, snapshot, &pt, &eps, seed)?;
+    let (m, s) = mean_std(&r);
+    let returns: Vec<f64> = eps.iter().map(|e| e.ret).collect();
+    let (rm, rs) = mean_std(&returns);
+    println!(
+        "intrinsic reward of {id} ({}) on {} oracle episodes of {} (return {rm:.1} ± {rs:.1}): \
+         {m:.6e} ± {s:.6e} per step",
+        pt.file.display(),
         eps.len(),
         oracle.display()
     );

@@ -25,6 +25,7 @@ use crate::model::{ObsSpace, State};
 use crate::plugin::Registry;
 use crate::replay::RawBatch;
 use crate::train::dreamer::Dreamer;
+use crate::train::explore::ExplorerHost;
 use crate::train::obs::batch_tensors;
 use crate::train::Config;
 
@@ -220,6 +221,31 @@ pub fn dynamics_discrepancy(
         out.push(js.iter().sum::<f64>() / js.len() as f64);
     }
     Ok(out)
+}
+
+/// The intrinsic reward a pre-training snapshot's explorer (restored as it was) gives each
+/// oracle episode: the mean over the episode's steps after the first, on the snapshot's world
+/// model (paper Table 1's x). Returns the explorer's id and the per-episode means.
+pub fn intrinsic_rewards(
+    registry: &Registry,
+    snapshot: &Path,
+    pt: &Model,
+    episodes: &[Episode],
+    seed: u64,
+) -> Result<(String, Vec<f64>)> {
+    let wm = &pt.dreamer.wm_frozen;
+    let mut x = ExplorerHost::from_snapshot(registry, snapshot, wm, seed, &Device::Cpu, true)?;
+    let mut noise = Rng::new(seed);
+    let mut out = Vec::with_capacity(episodes.len());
+    for ep in episodes {
+        let batch = batch_tensors(&ep.raw, &pt.obs, pt.action_dim, &Device::Cpu)?;
+        let r = x
+            .replayed_rewards(&batch, wm, &mut noise)?
+            .squeeze(0)?
+            .to_vec1::<f32>()?;
+        out.push(r[1..].iter().map(|&v| v as f64).sum::<f64>() / (r.len() - 1) as f64);
+    }
+    Ok((x.descriptor().id.clone(), out))
 }
 
 /// The per-step JS divergence helper's contract, on logits with known distributions.

@@ -287,6 +287,96 @@ impl ExplorerHost {
         Ok(v)
     }
 
+    /// The explorer a snapshot was pre-trained with (its metadata's `explorer`, the loaded plugin
+    /// of the same version), restored from the snapshot's `explorer_state` when `restore`.
+    pub fn from_snapshot(
+        registry: &Registry,
+        dir: &std::path::Path,
+        wm: &WorldModel,
+        seed: u64,
+        dev: &Device,
+        restore: bool,
+    ) -> Result<Self> {
+        use crate::checkpoint;
+        let name = dir.display();
+        let md = checkpoint::read_metadata(&dir.join(checkpoint::AGENT_FILE))
+            .with_context(|| format!("reading the snapshot {name}"))?;
+        let (id, version) = match (md.get("explorer"), md.get("explorer_version")) {
+            (Some(i), Some(v)) => (i, v),
+            _ => bail!("{name} names no explorer: it is not a pre-training snapshot"),
+        };
+        let snap: super::Config =
+            serde_json::from_str(md.get("config").context("the snapshot has no config")?)?;
+        let desc = resolve(registry, id)?;
+        if desc.version != *version {
+            bail!(
+                "snapshot {name} was pre-trained with explorer {id} {version}, but {} is loaded; \
+                 use the plugin version that wrote it",
+                desc.version
+            );
+        }
+        let config = snap.explore.map(|e| e.config).unwrap_or_default();
+        let mut x = ExplorerHost::new(desc, &config, wm, seed, dev)
+            .with_context(|| format!("creating explorer {id}"))?;
+        if restore {
+            let state = checkpoint::load(&dir.join(checkpoint::STATE_FILE))?;
+            if let Some(blob) = state.tensors.get("explorer_state") {
+                x.load(&blob.to_vec1::<u8>()?)
+                    .with_context(|| format!("restoring explorer {id} from snapshot {name}"))?;
+            }
+        }
+        Ok(x)
+    }
+
+    /// The explorer's rewards (B, T) of a replayed batch without training it (for analysis): a
+    /// relabelling explorer's relabelled rewards, or a scoring explorer's reward of the
+    /// posterior states along the batch (state t entered by the batch's action t).
+    pub fn replayed_rewards(
+        &mut self,
+        batch: &Batch,
+        wm: &WorldModel,
+        noise: &mut dyn reverie_nn::Noise,
+    ) -> Result<Tensor> {
+        let (b, t) = batch.dims();
+        if self.relabels() {
+            let inputs = self.replay_inputs(batch, wm)?;
+            let r = self.plugin.relabel(&views(&inputs), b, t)?;
+            return Ok(Tensor::from_vec(r, (b, t), batch.reward.device())?);
+        }
+        if !self.rewards_imagination() {
+            bail!(
+                "explorer {} gives no reward of states (random actions)",
+                self.desc.id
+            );
+        }
+        if t < 2 {
+            bail!("a batch of {t} step(s): a scored trajectory needs at least 2");
+        }
+        let post = wm.rssm.observe(
+            &wm.embed(&batch.obs)?,
+            &batch.action,
+            &batch.is_first,
+            noise,
+        )?;
+        let at = |x: &Tensor, i: usize| -> Result<Tensor> { Ok(x.narrow(1, i, 1)?.squeeze(1)?) };
+        let imag = Imagined {
+            states: (0..t)
+                .map(|i| {
+                    Ok(crate::model::State {
+                        stoch: at(&post.stoch, i)?,
+                        deter: at(&post.deter, i)?,
+                    })
+                })
+                .collect::<Result<_>>()?,
+            dists: vec![],
+            actions: (1..t)
+                .map(|i| at(&batch.action, i))
+                .collect::<Result<_>>()?,
+            context: None,
+        };
+        Ok(self.reward(&imag)?.t()?.contiguous()?)
+    }
+
     /// Before the world-model step (relabelling explorers): trains on the batch, then replaces
     /// its rewards with the explorer's. `wm` is the frozen view (embeddings without a graph).
     pub fn relabel(&mut self, batch: &mut Batch, wm: &WorldModel) -> Result<Vec<(String, f64)>> {
