@@ -322,38 +322,21 @@ fn skill_explorer(
         );
     }
     let dir = Path::new(&f.from);
-    let name = dir.display();
-    let md = checkpoint::read_metadata(&dir.join(checkpoint::AGENT_FILE))
-        .with_context(|| format!("reading the snapshot {name}"))?;
-    let (id, version) = match (md.get("explorer"), md.get("explorer_version")) {
-        (Some(i), Some(v)) => (i, v),
-        _ => bail!("snapshot {name} has skill heads (context_dim {k}) but names no explorer"),
-    };
-    let snap: Config = serde_json::from_str(md.get("config").context("snapshot has no config")?)?;
-    let desc = explore::resolve(registry, id)?;
-    if desc.version != *version {
+    let x = ExplorerHost::from_snapshot(
+        registry,
+        dir,
+        &agent.wm,
+        seed,
+        agent.device(),
+        f.init_explorer,
+    )?;
+    if x.descriptor().flags & reverie_sdk::RV_CAP_REGRESS_CONTEXT == 0 {
         bail!(
-            "snapshot {name} was pre-trained with explorer {id} {version}, but {} is loaded; \
-             fine-tune it with the plugin version that wrote it",
-            desc.version
+            "explorer {} gives skills but cannot choose one for a task (no regress_context), \
+             so snapshot {} cannot be fine-tuned",
+            x.descriptor().id,
+            dir.display()
         );
-    }
-    if desc.flags & reverie_sdk::RV_CAP_REGRESS_CONTEXT == 0 {
-        bail!(
-            "explorer {id} gives skills but cannot choose one for a task (no regress_context), \
-             so snapshot {name} cannot be fine-tuned"
-        );
-    }
-    let config = snap.explore.map(|e| e.config).unwrap_or_default();
-    let mut x = ExplorerHost::new(desc, &config, &agent.wm, seed, agent.device())
-        .with_context(|| format!("creating explorer {id}"))?;
-    if !f.init_explorer {
-        return Ok(x);
-    }
-    let state = checkpoint::load(&dir.join(checkpoint::STATE_FILE))?;
-    if let Some(blob) = state.tensors.get("explorer_state") {
-        x.load(&blob.to_vec1::<u8>()?)
-            .with_context(|| format!("restoring explorer {id} from snapshot {name}"))?;
     }
     Ok(x)
 }
