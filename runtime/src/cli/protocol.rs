@@ -391,6 +391,20 @@ fn print_plan(plan: &Plan, root: Option<&Path>) -> Result<()> {
             String::new()
         }
     );
+    let secs: Vec<Option<f64>> = est.iter().map(|e| e.1).collect();
+    let at_once: Vec<String> = [2, 4, 16, 64]
+        .iter()
+        .map(|&j| {
+            format!(
+                "{j} at a time {}",
+                hours(estimate::makespan(plan, &secs, j))
+            )
+        })
+        .collect();
+    println!(
+        "  wall time, runs scheduled as `run` does: {}",
+        at_once.join(", ")
+    );
     println!(
         "  GPU-hours: no measured figure (no GPU has been lent to this project; \
          scripts/gpu-checks.sh times an update on one)"

@@ -157,6 +157,48 @@ pub fn estimate(plan: &Plan, rows: &[Row]) -> Result<Vec<(u64, Option<f64>)>> {
         .collect()
 }
 
+/// Wall time of the plan with `jobs` runs at a time, as `run_local` schedules it (the first ready
+/// run in plan order whenever a worker is free; a fine-tune ready once its pre-training ended), from
+/// each run's seconds (`None` counts as 0).
+pub fn makespan(plan: &Plan, seconds: &[Option<f64>], jobs: usize) -> f64 {
+    let mut ends: std::collections::HashMap<&str, f64> = Default::default();
+    let mut free = vec![0.0f64; jobs.max(1)];
+    let mut todo: Vec<usize> = (0..plan.runs.len()).collect();
+    while !todo.is_empty() {
+        // The worker free first takes the first run whose pre-training ended by then, or waits
+        // for the earliest pre-training to end.
+        let (w, &at) = free
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .expect("a worker");
+        let ready_at = |i: usize| match &plan.runs[i].needs {
+            None => Some(0.0),
+            Some((p, _)) => ends.get(p.as_str()).copied(),
+        };
+        let pick = todo
+            .iter()
+            .position(|&i| ready_at(i).is_some_and(|t| t <= at))
+            .or_else(|| {
+                (0..todo.len())
+                    .filter(|&k| ready_at(todo[k]).is_some())
+                    .min_by(|&a, &b| {
+                        ready_at(todo[a])
+                            .unwrap()
+                            .total_cmp(&ready_at(todo[b]).unwrap())
+                    })
+            });
+        // A plan lists every pre-training before the fine-tunes that need it.
+        let k = pick.expect("a run of the plan is ready or waits for a scheduled one");
+        let i = todo.remove(k);
+        let start = at.max(ready_at(i).unwrap_or(at));
+        let end = start + seconds[i].unwrap_or(0.0);
+        ends.insert(&plan.runs[i].id, end);
+        free[w] = end;
+    }
+    ends.values().copied().fold(0.0, f64::max)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -208,6 +250,14 @@ mod tests {
         let est = estimate(&plan, &[row]).unwrap();
         assert_eq!(est[1].1, Some(3600.0));
         assert_eq!(est[2].1, Some(1800.0 * 2.50));
+        // Two at a time: the pre-training first (4600 × 1.45 = 6670 s) beside nothing else that
+        // is ready, then both fine-tunes side by side.
+        let est = estimate(&plan, &[]).unwrap();
+        let secs: Vec<Option<f64>> = est.iter().map(|e| e.1).collect();
+        let one = makespan(&plan, &secs, 1);
+        assert!((one - (6670.0 + 1458.0 + 4500.0)).abs() < 1e-6, "{one}");
+        let two = makespan(&plan, &secs, 2);
+        assert!((two - (6670.0 + 4500.0)).abs() < 1e-6, "{two}");
         // No figure for the tiny preset.
         let mut tiny = plan.clone();
         tiny.matrix.preset = "tiny".into();
