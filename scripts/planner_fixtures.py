@@ -5,7 +5,7 @@ An independent PyTorch twin of reference notes §10 (`DreamerAgent.plan`), writt
 reference's own layout ((H, N, A) tensors, torch.topk, numpy-style categorical draw), on tiny shapes
 with a quadratic toy return V(seq) = -scale * sum_t |a_t - target_t|^2 in place of the world model's
 lambda-return. The random numbers are drawn here (torch generator, fixed seed) and written into the
-fixture; the Rust test replays exactly that stream through the core's `Noise` hook, in the order the
+fixture; the Rust test replays exactly that stream through the core's `PlannerNoise` hook, in the order the
 core draws it:
 
   per iteration: S*H*A standard normals, laid out [S, H, A] (the twin transposes them to (H, S, A));

@@ -1,7 +1,9 @@
 //! A small seeded RNG (xoshiro256**), because candle's CPU RNG cannot be seeded
-//! (`Device::Cpu.set_seed` returns an error in candle 0.11). Every random draw in reverie goes
-//! through this type, so a run is reproducible from its seed and the state can be saved in a
-//! checkpoint for exact resume.
+//! (`Device::Cpu.set_seed` returns an error in candle 0.11). Every random draw of the runtime
+//! and the Rust explorers goes through this type, so a run is reproducible from its seed and the
+//! state can be saved in a checkpoint for exact resume. The planner plugins draw from their own
+//! stream instead (`reverie_planner_common::PlannerRng`, xoshiro256++, behind `PlannerNoise`),
+//! saved in their state blob.
 
 use candle_core::{Device, Result, Shape, Tensor};
 

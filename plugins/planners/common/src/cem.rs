@@ -36,7 +36,7 @@ use std::time::{Duration, Instant};
 
 use reverie_sdk::{Model, PlannerSpec, PluginError, PluginResult, RV_ERR_NON_FINITE};
 
-use crate::rng::{Noise, Rng};
+use crate::rng::{PlannerNoise, PlannerRng};
 use crate::CemConfig;
 
 /// The host model as the core sees it: the SDK's [`Model`] in the plugins, a Rust toy in tests.
@@ -116,7 +116,7 @@ pub struct Cem {
     a: usize,
     low: Vec<f32>,
     high: Vec<f32>,
-    rng: Rng,
+    rng: PlannerRng,
     has_prev: bool,
     prev_mean: Vec<f32>,
     mean: Vec<f32>,
@@ -167,7 +167,7 @@ impl Cem {
             a,
             low: spec.action_low.clone(),
             high: spec.action_high.clone(),
-            rng: Rng::new(spec.seed),
+            rng: PlannerRng::new(spec.seed),
             has_prev: false,
             prev_mean: vec![0.0; ha],
             mean: vec![0.0; ha],
@@ -218,7 +218,7 @@ impl Cem {
         explore: bool,
         action: &mut [f32],
     ) -> PluginResult<()> {
-        let mut rng = std::mem::replace(&mut self.rng, Rng::new(0));
+        let mut rng = std::mem::replace(&mut self.rng, PlannerRng::new(0));
         let r = self.plan_with(model, &mut rng, explore, action);
         self.rng = rng;
         r
@@ -228,7 +228,7 @@ impl Cem {
     pub fn plan_with(
         &mut self,
         model: &mut impl PlanModel,
-        noise: &mut impl Noise,
+        noise: &mut impl PlannerNoise,
         explore: bool,
         action: &mut [f32],
     ) -> PluginResult<()> {
@@ -408,7 +408,7 @@ impl Cem {
     fn finish_early(
         &mut self,
         model: &mut impl PlanModel,
-        noise: &mut impl Noise,
+        noise: &mut impl PlannerNoise,
         done: usize,
         explore: bool,
         action: &mut [f32],
@@ -437,7 +437,7 @@ impl Cem {
     }
 
     /// Adds the exploration noise (`explore`), clamps, and records the trace.
-    fn finish(&mut self, noise: &mut impl Noise, explore: bool, action: &mut [f32]) {
+    fn finish(&mut self, noise: &mut impl PlannerNoise, explore: bool, action: &mut [f32]) {
         let a = self.a;
         if explore {
             let z = &mut self.eps[..a];
@@ -518,7 +518,8 @@ impl Cem {
         for w in &mut s {
             *w = u64::from_le_bytes(r.take(8).ok_or_else(trunc)?.try_into().unwrap());
         }
-        let rng = Rng::from_state(s).ok_or_else(|| bad("the RNG state is all zero".into()))?;
+        let rng =
+            PlannerRng::from_state(s).ok_or_else(|| bad("the RNG state is all zero".into()))?;
         let has_prev = match r.take(1).ok_or_else(trunc)?[0] {
             0 => false,
             1 => true,

@@ -2,18 +2,19 @@
 //! Box-Muller pairs. Small and dependency-free so that the planner crates do not pull in the
 //! tensor stack; its 32-byte state is saved with the planner.
 
-/// Where the planner's random numbers come from. [`Rng`] in the plugins; tests replay a recorded
-/// stream through it (the fixture twin reads the same numbers).
-pub trait Noise {
+/// Where the planner's random numbers come from. [`PlannerRng`] in the plugins; tests replay a
+/// recorded stream through it (the fixture twin reads the same numbers).
+pub trait PlannerNoise {
     /// Fills `out` with standard normals.
     fn normals(&mut self, out: &mut [f32]);
     /// One uniform in [0, 1).
     fn uniform(&mut self) -> f64;
 }
 
-/// xoshiro256++.
+/// xoshiro256++. Not the runtime's `reverie_nn::Rng` (xoshiro256**, candle tensors): the planner
+/// plugins keep their own stream, with its own algorithm, in their state blob.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Rng {
+pub struct PlannerRng {
     s: [u64; 4],
 }
 
@@ -25,11 +26,11 @@ fn splitmix64(x: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
-impl Rng {
+impl PlannerRng {
     /// A stream from `seed`.
     pub fn new(seed: u64) -> Self {
         let mut x = seed;
-        Rng {
+        PlannerRng {
             s: [
                 splitmix64(&mut x),
                 splitmix64(&mut x),
@@ -47,7 +48,7 @@ impl Rng {
     /// A stream restored from [`state`](Self::state); `None` for the all-zero state, which
     /// xoshiro cannot leave.
     pub fn from_state(s: [u64; 4]) -> Option<Self> {
-        (s != [0; 4]).then_some(Rng { s })
+        (s != [0; 4]).then_some(PlannerRng { s })
     }
 
     /// The next 64 random bits.
@@ -71,7 +72,7 @@ impl Rng {
     }
 }
 
-impl Noise for Rng {
+impl PlannerNoise for PlannerRng {
     fn normals(&mut self, out: &mut [f32]) {
         for pair in out.chunks_mut(2) {
             let u1 = 1.0 - self.unit(); // (0, 1]
@@ -96,7 +97,7 @@ mod tests {
 
     #[test]
     fn normals_have_unit_moments_and_streams_repeat() {
-        let mut r = Rng::new(3);
+        let mut r = PlannerRng::new(3);
         let mut v = vec![0f32; 100_001];
         r.normals(&mut v);
         let n = v.len() as f64;
@@ -104,11 +105,11 @@ mod tests {
         let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
         assert!(mean.abs() < 0.01, "{mean}");
         assert!((var - 1.0).abs() < 0.02, "{var}");
-        let mut a = Rng::new(9);
-        let mut b = Rng::from_state(Rng::new(9).state()).unwrap();
+        let mut a = PlannerRng::new(9);
+        let mut b = PlannerRng::from_state(PlannerRng::new(9).state()).unwrap();
         assert_eq!(a.next_u64(), b.next_u64());
-        assert_ne!(Rng::new(1).next_u64(), Rng::new(2).next_u64());
-        assert!(Rng::from_state([0; 4]).is_none());
+        assert_ne!(PlannerRng::new(1).next_u64(), PlannerRng::new(2).next_u64());
+        assert!(PlannerRng::from_state([0; 4]).is_none());
         let u = a.uniform();
         assert!((0.0..1.0).contains(&u));
     }

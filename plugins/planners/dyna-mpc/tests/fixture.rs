@@ -1,11 +1,11 @@
 //! Dyna-MPC against the PyTorch twin of reference notes §10 (scripts/planner_fixtures.py): the same
-//! random numbers replayed through the core's `Noise` hook, a quadratic toy return, three calls
+//! random numbers replayed through the core's `PlannerNoise` hook, a quadratic toy return, three calls
 //! (cold eval, warm explore, cold eval after reset). Every iteration's elite set, the drawn elite,
 //! the action and the final mean and std must equal the twin's.
 
 use std::path::Path;
 
-use reverie_planner_common::{Cem, CemConfig, Noise, PlanModel};
+use reverie_planner_common::{Cem, CemConfig, PlanModel, PlannerNoise};
 use reverie_sdk::{PlannerSpec, PluginResult};
 use serde_json::Value;
 
@@ -15,7 +15,7 @@ struct Replay {
     uniform: Option<f64>,
 }
 
-impl Noise for Replay {
+impl PlannerNoise for Replay {
     fn normals(&mut self, out: &mut [f32]) {
         let end = self.at + out.len();
         assert!(
