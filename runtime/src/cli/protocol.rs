@@ -36,6 +36,9 @@ pub(super) enum ProtocolCommand {
         /// Threads per run (default: the matrix's `threads`, else this machine's cores / jobs).
         #[arg(long)]
         threads: Option<usize>,
+        /// Where the runs train: cpu, cuda or cuda:N (a build with `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// Execute one run of a study root to its end (what each Slurm array task runs).
     Exec {
@@ -50,6 +53,9 @@ pub(super) enum ProtocolCommand {
         index: Option<usize>,
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// Where the runs train: cpu, cuda or cuda:N (a build with `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// Write the plan as Slurm job arrays (pre-training, then fine-tuning after it) and submit.
     Slurm {
@@ -74,6 +80,9 @@ pub(super) enum ProtocolCommand {
         /// Submit with sbatch after writing (otherwise: run <root>/slurm/submit.sh yourself).
         #[arg(long)]
         submit: bool,
+        /// Where the runs train: cpu, cuda or cuda:N (a build with `--features cuda`).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// Where every run of a study root stands.
     Status { root: PathBuf },
@@ -150,6 +159,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
             root,
             jobs,
             threads,
+            device,
         } => {
             let root = Root::new(root);
             let plan = match matrix {
@@ -164,7 +174,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
             let threads = threads
                 .or(plan.matrix.threads)
                 .unwrap_or((cores / jobs.max(&1)).max(1));
-            let opts = exec_options(cli, threads)?;
+            let opts = exec_options(cli, threads, device)?;
             eprintln!(
                 "protocol: {} runs in {}, {jobs} at a time, {threads} thread(s) each",
                 plan.runs.len(),
@@ -197,6 +207,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
             stage,
             index,
             threads,
+            device,
         } => {
             let root = Root::new(root);
             let plan = root.plan()?;
@@ -207,7 +218,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
                 }
                 _ => bail!("name the run: --id ID, or --stage pretrain|finetune --index I"),
             };
-            let row = exec(&root, &plan, &id, &exec_options(cli, *threads)?)?;
+            let row = exec(&root, &plan, &id, &exec_options(cli, *threads, device)?)?;
             println!(
                 "{id}: {} frames, {} updates, {:.0} s{}",
                 row.frames,
@@ -227,6 +238,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
             time,
             sbatch,
             submit,
+            device,
         } => {
             std::fs::create_dir_all(root)
                 .with_context(|| format!("creating {}", root.display()))?;
@@ -241,6 +253,7 @@ pub(super) fn run(cli: &Cli, c: &ProtocolCommand) -> Result<()> {
                 time: time.clone(),
                 extra: sbatch.clone(),
                 global_args: global_args(cli)?,
+                device: device.clone(),
             };
             let w = slurm::write(&root, &plan, &o)?;
             for p in [&w.pretrain, &w.finetune].into_iter().flatten() {
@@ -310,11 +323,14 @@ fn global_args(cli: &Cli) -> Result<Vec<String>> {
     Ok(out)
 }
 
-fn exec_options(cli: &Cli, threads: usize) -> Result<ExecOptions> {
+fn exec_options(cli: &Cli, threads: usize, device: &str) -> Result<ExecOptions> {
+    // Refused here, before any run starts, rather than by every run.
+    reverie_nn::device::parse(device).map_err(|e| anyhow::anyhow!("--device: {e}"))?;
     Ok(ExecOptions {
         exe: std::env::current_exe().context("finding the reverie executable")?,
         threads,
         global_args: global_args(cli)?,
+        device: device.to_string(),
     })
 }
 

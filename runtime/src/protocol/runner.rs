@@ -211,6 +211,8 @@ pub struct ExecOptions {
     pub threads: usize,
     /// Extra global arguments (`--plugin-path ...`).
     pub global_args: Vec<String>,
+    /// Where the runs train (`--device`: cpu, cuda, cuda:N; a run may resume on another).
+    pub device: String,
 }
 
 /// Executes one run to its end (or adds the row of a folder that already reached it) and
@@ -256,6 +258,7 @@ pub fn exec(root: &Root, plan: &Plan, id: &str, opts: &ExecOptions) -> Result<Ro
             .arg(run.stage.name())
             .args(&run.args);
         cmd.arg("--run").arg(&dir).arg("--quiet");
+        cmd.arg("--device").arg(&opts.device);
         if let Some((pre, frames)) = &run.needs {
             cmd.arg("--from").arg(root.snapshot(pre, *frames)?);
         }

@@ -29,6 +29,8 @@ pub struct SlurmOptions {
     pub extra: Vec<String>,
     /// Global `reverie` arguments (`--plugin-path ...`).
     pub global_args: Vec<String>,
+    /// Where the runs train (`--device`; cuda with `--sbatch=--gres=gpu:1`).
+    pub device: String,
 }
 
 /// Single-quotes a word for sh.
@@ -84,12 +86,13 @@ pub fn script(root: &Root, plan: &Plan, stage: Stage, o: &SlurmOptions) -> Optio
     s.push_str("set -euo pipefail\n");
     let global: Vec<String> = o.global_args.iter().map(|a| sh(a)).collect();
     s.push_str(&format!(
-        "exec {} {} protocol exec {} --stage {} --index \"$SLURM_ARRAY_TASK_ID\" --threads \"${{SLURM_CPUS_PER_TASK:-{}}}\"\n",
+        "exec {} {} protocol exec {} --stage {} --index \"$SLURM_ARRAY_TASK_ID\" --threads \"${{SLURM_CPUS_PER_TASK:-{}}}\" --device {}\n",
         sh(&o.exe.display().to_string()),
         global.join(" "),
         sh(&root.dir.display().to_string()),
         stage.name(),
-        o.cpus
+        o.cpus,
+        sh(&o.device)
     ));
     Some(s)
 }
@@ -196,6 +199,7 @@ mod tests {
             time: "01:00:00".into(),
             extra: vec![],
             global_args: vec![],
+            device: "cuda:0".into(),
         };
         let w = write(&root, &plan, &o).unwrap();
         let pre = std::fs::read_to_string(w.pretrain.unwrap()).unwrap();
@@ -206,6 +210,7 @@ mod tests {
             "{pre}"
         );
         assert!(pre.contains("--stage pretrain --index \"$SLURM_ARRAY_TASK_ID\""));
+        assert!(pre.trim_end().ends_with("--device 'cuda:0'"), "{pre}");
         let ft = std::fs::read_to_string(w.finetune.unwrap()).unwrap();
         assert!(ft.contains("#SBATCH --array=0-7\n"), "{ft}");
         let submit = std::fs::read_to_string(&w.submit).unwrap();
