@@ -578,7 +578,7 @@ fn w4(a: &Args, mode: &str) -> Result<()> {
     report(mode, "w4_plan", &tag, macs, &ts);
     if mode == "fast" {
         // The no-autograd planner (kernels::plan) on the same weights and random stream.
-        use reverie_nn::kernels::plan::{onehot_indices, ImagNet, MlpNet, PlanConfig, Planner};
+        use reverie_nn::kernels::plan::{onehot_indices, ImagNet, MlpNet, MppiConfig, MppiLoop};
         let net = ImagNet::new(
             &rssm.img_in,
             &rssm.cell,
@@ -587,14 +587,14 @@ fn w4(a: &Args, mode: &str) -> Result<()> {
             S,
             C,
         )?;
-        let cfg = PlanConfig {
+        let cfg = MppiConfig {
             candidates: n,
             horizon: h,
             iterations: iters,
             elites,
             ..Default::default()
         };
-        let mut p = Planner::new(net, MlpNet::new(&reward)?, MlpNet::new(&critic)?, cfg);
+        let mut p = MppiLoop::new(net, MlpNet::new(&reward)?, MlpNet::new(&critic)?, cfg);
         let d0 = deter0.flatten_all()?.to_vec1::<f32>()?;
         let s0 = onehot_indices(&stoch0.flatten_all()?.to_vec1::<f32>()?, C);
         let mut r_host = r_check.clone();

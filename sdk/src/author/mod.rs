@@ -301,7 +301,8 @@ fn host_status(call: &str, st: RvStatus) -> PluginResult<()> {
     }
 }
 
-/// A planner: chooses actions through host model callbacks; never links the model.
+/// A planner: chooses actions through host model callbacks; never links the model. The host
+/// holds an instance of it as `reverie::plugin::Planner` (the same plugin, from the host's side).
 pub trait Planner: Sized + 'static {
     /// Descriptor facts.
     const META: Meta;

@@ -14,7 +14,7 @@
 //! - [`rnn::layer_norm`] and [`rnn::gru_gates`]: DreamerV2's LN-GRU cell as two fused ops;
 //! - [`cat::onehot_st`], [`cat::onehot_sample`], [`cat::categorical_kl`]: the 32×32 latents'
 //!   straight-through Gumbel-max sample and KL, one op each;
-//! - [`plan::Planner`]: a no-autograd MPPI planning loop on preallocated buffers, with the
+//! - [`plan::MppiLoop`]: a no-autograd MPPI planning loop on preallocated buffers, with the
 //!   one-hot latents kept as indices (sparse Linears);
 //! - [`act::ActNet`]: the acting step (encoder, posterior update, actor) the same way;
 //! - [`imagine::ImagineNet`]: the model calls of a planner plugin (`evaluate`,

@@ -2,12 +2,13 @@
 //!
 //! Its building blocks ([`Dense`], [`DeterNet`], [`ImagNet::prior_step`], [`MlpNet`]) are what
 //! the acting engine ([`super::act`]) and the planner plugins' model calls
-//! ([`super::imagine`]) run on. [`Planner`] is the W4 workload (BENCHMARKS.md,
+//! ([`super::imagine`]) run on. [`MppiLoop`] is the W4 workload (BENCHMARKS.md,
 //! "Workloads W1–W4") on them, the loop that benchmark times against its
-//! PyTorch twin (`cargo bench -p reverie-nn --bench kernels -- w4`); the plugins plan with
-//! their own CEM core instead.
+//! PyTorch twin (`cargo bench -p reverie-nn --bench kernels -- w4`); it is not a planner in
+//! the plugin sense (the SDK's `Planner` trait, the host's `plugin::Planner`): the plugins plan
+//! with their own CEM core instead.
 //!
-//! [`Planner::plan`] runs MPPI / CEM over N candidate action sequences of horizon H: each
+//! [`MppiLoop::plan`] runs MPPI / CEM over N candidate action sequences of horizon H: each
 //! iteration samples actions, rolls all N latents through the RSSM prior (LN-GRU + prior head +
 //! one-hot sample), scores them with the reward MLP on all H·N features plus γ^H·critic(last),
 //! and refits the action mean/std on the top-k elites with softmax weights. Everything works on
@@ -661,7 +662,7 @@ impl SplitRows for HeadRows<'_> {
 
 /// MPPI settings (workload W4 of BENCHMARKS.md; the Dyna-MPC planner's defaults).
 #[derive(Clone, Debug)]
-pub struct PlanConfig {
+pub struct MppiConfig {
     pub candidates: usize,
     pub horizon: usize,
     pub iterations: usize,
@@ -673,9 +674,9 @@ pub struct PlanConfig {
     pub gamma: f32,
 }
 
-impl Default for PlanConfig {
+impl Default for MppiConfig {
     fn default() -> Self {
-        PlanConfig {
+        MppiConfig {
             candidates: 512,
             horizon: 5,
             iterations: 12,
@@ -689,12 +690,12 @@ impl Default for PlanConfig {
     }
 }
 
-/// The planner with its buffers (sized for one config).
-pub struct Planner {
+/// The W4 benchmark's MPPI loop with its buffers (sized for one config).
+pub struct MppiLoop {
     pub net: ImagNet,
     pub reward: MlpNet,
     pub critic: MlpNet,
-    pub cfg: PlanConfig,
+    pub cfg: MppiConfig,
     acts: Vec<f32>,
     idx: Vec<u32>,
     deters: Vec<f32>,
@@ -707,12 +708,12 @@ pub struct Planner {
     order: Vec<usize>,
 }
 
-impl Planner {
-    pub fn new(net: ImagNet, reward: MlpNet, critic: MlpNet, cfg: PlanConfig) -> Self {
+impl MppiLoop {
+    pub fn new(net: ImagNet, reward: MlpNet, critic: MlpNet, cfg: MppiConfig) -> Self {
         let (n, h) = (cfg.candidates, cfg.horizon);
         let units = reward.units().max(critic.units());
         let t = &net.trans;
-        Planner {
+        MppiLoop {
             acts: vec![0.0; h * n * t.action],
             idx: vec![0; (h + 1) * n * t.groups],
             deters: vec![0.0; (h + 1) * n * t.deter],
@@ -887,7 +888,7 @@ mod tests {
 
     /// The host rollout equals the candle layers' img_step and heads on the same noise.
     #[test]
-    fn kernels_planner_step_and_heads_match_the_candle_layers() -> Result<()> {
+    fn kernels_mppi_loop_step_and_heads_match_the_candle_layers() -> Result<()> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(70);
         let mut store = ParamStore::new();
@@ -899,14 +900,14 @@ mod tests {
         let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
         let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, units, 3, Some(1))?;
         let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
-        let cfg = PlanConfig {
+        let cfg = MppiConfig {
             candidates: n,
             horizon: 1,
             iterations: 1,
             elites: 3,
             ..Default::default()
         };
-        let mut p = Planner::new(
+        let mut p = MppiLoop::new(
             net.clone(),
             MlpNet::new(&reward)?,
             MlpNet::new(&reward)?,
@@ -962,13 +963,13 @@ mod tests {
     }
 
     #[test]
-    fn kernels_planner_gives_the_same_plan_on_any_number_of_threads() -> Result<()> {
+    fn kernels_mppi_loop_gives_the_same_plan_on_any_number_of_threads() -> Result<()> {
         // Large enough that the prior steps and heads are cut into row blocks (above PAR_MACS),
         // on 3 threads so that the blocks are uneven; the plan must be bitwise the 1-thread one.
         let (g, cl, d) = (8, 16, 64);
         let (net, reward) = random_nets(72, (g, cl, d, 64, 3), 64, 3)?;
         let mut rng = Rng::new(73);
-        let cfg = PlanConfig {
+        let cfg = MppiConfig {
             candidates: 200,
             horizon: 3,
             iterations: 3,
@@ -978,12 +979,12 @@ mod tests {
         let macs = net.trans.gru.k * net.trans.gru.n;
         let deter0: Vec<f32> = rng.normal_vec(d);
         let stoch0: Vec<u32> = (0..g as u32).map(|i| i % cl as u32).collect();
-        let plan_on = |threads: usize| -> Result<(Vec<f32>, Planner, usize)> {
+        let plan_on = |threads: usize| -> Result<(Vec<f32>, MppiLoop, usize)> {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .expect("a thread pool");
-            let mut p = Planner::new(
+            let mut p = MppiLoop::new(
                 net.clone(),
                 MlpNet::new(&reward)?,
                 MlpNet::new(&reward)?,
@@ -1010,20 +1011,20 @@ mod tests {
     }
 
     #[test]
-    fn kernels_planner_is_deterministic_and_bounded() -> Result<()> {
+    fn kernels_mppi_loop_is_deterministic_and_bounded() -> Result<()> {
         // The planner returns a finite action in [-1, 1] of the right size, the same for the
         // same seed. (Equality with the candle planning loop is checked by the w4 bench.)
         let (d, a) = (5, 2);
         let (net, reward) = random_nets(71, (2, 3, d, 4, a), 8, 2)?;
-        let cfg = PlanConfig {
+        let cfg = MppiConfig {
             candidates: 40,
             horizon: 3,
             iterations: 4,
             elites: 8,
             ..Default::default()
         };
-        let mk = || -> Result<Planner> {
-            Ok(Planner::new(
+        let mk = || -> Result<MppiLoop> {
+            Ok(MppiLoop::new(
                 net.clone(),
                 MlpNet::new(&reward)?,
                 MlpNet::new(&reward)?,

@@ -97,7 +97,9 @@ unsafe extern "C" fn bridge_rollout(
     b.run(|m| m.policy_rollout(n as usize, h as usize, sample != 0, out))
 }
 
-/// A live planner instance.
+/// A live instance of a planner plugin: the host's side of what the plugin implements as the
+/// SDK's `reverie_sdk::Planner` trait (one meaning, a planner plugin, seen from the two sides of
+/// the ABI, as [`super::Explorer`] and [`super::Env`] are).
 pub struct Planner {
     h: Handle,
     vt: RvPlannerVtable,
