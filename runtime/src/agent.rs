@@ -799,7 +799,7 @@ impl Agent {
                 1 => true,
                 f => return Err(bad(format!("{} is {f}, not 0 or 1", k("first")))),
             };
-            let indices = onehot_indices(&stoch, groups, classes)
+            let indices = checked_onehot_indices(&stoch, groups, classes)
                 .map_err(|m| bad(format!("{}: {m}", k("stoch"))))?;
             let rng = raw(read(&k("rng"), 32, DType::U8)?, &k("rng"))?;
             let mut words = [0u64; 4];
@@ -892,8 +892,15 @@ impl Agent {
     }
 }
 
-/// The class of each group of a one-hot vector; `None` for the all-zero start state.
-fn onehot_indices(v: &[f32], groups: usize, classes: usize) -> Result<Option<Vec<u32>>, String> {
+/// The class of each group of a stored one-hot vector, checked: every group must hold exactly
+/// one 1 and zeros elsewhere (an error names the first that does not); `None` for the all-zero
+/// start state. Not `reverie_nn::kernels::plan::onehot_indices`, which takes each group's
+/// argmax of any vector and checks nothing.
+fn checked_onehot_indices(
+    v: &[f32],
+    groups: usize,
+    classes: usize,
+) -> Result<Option<Vec<u32>>, String> {
     if v.iter().all(|&x| x == 0.0) {
         return Ok(None);
     }

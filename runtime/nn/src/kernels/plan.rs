@@ -839,7 +839,8 @@ impl MppiLoop {
     }
 }
 
-/// The class index of each group of a one-hot vector (groups × classes).
+/// The class index of each group of a one-hot vector (groups × classes): each group's argmax
+/// (the first on ties), with no check that the vector is one-hot.
 pub fn onehot_indices(onehot: &[f32], classes: usize) -> Vec<u32> {
     onehot
         .chunks_exact(classes)
