@@ -9,7 +9,7 @@
 
 use reverie::plugin::Registry;
 use reverie_env_pointmass::PointMass;
-use reverie_sdk::{Env as _, Observation};
+use reverie_sdk::{Env as _, ObsBuffers};
 use std::time::Instant;
 
 const CALLS: usize = 20_000;
@@ -28,7 +28,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     abi_env.reset(&mut abi_obs)?;
     let mut direct = PointMass::create(CONFIG)?;
     let mut state = [0f32; 6];
-    direct.reset(&mut Observation {
+    direct.reset(&mut ObsBuffers {
         pixels: None,
         state: Some(&mut state),
     })?;
@@ -40,7 +40,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for _ in 0..CALLS {
             std::hint::black_box(direct.step(
                 std::hint::black_box(&action),
-                &mut Observation {
+                &mut ObsBuffers {
                     pixels: None,
                     state: Some(&mut state),
                 },

@@ -49,7 +49,8 @@ use crate::train::Config;
 /// The actor planner's id: the actor acts on the host engine, without a plugin call.
 const ACTOR: &str = "org.reverie.planner.actor";
 
-/// One observation per slot, back to back.
+/// What a caller hands [`Agent::step`]: one observation per slot, back to back. (An env plugin
+/// writes its observation into the SDK's `reverie_sdk::ObsBuffers` instead.)
 #[derive(Clone, Copy, Debug)]
 pub enum Observation<'a> {
     /// u8 frames, each H×W×C row-major (the env's layout).

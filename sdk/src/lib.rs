@@ -20,5 +20,5 @@ pub mod build;
 
 pub use abi::*;
 pub use author::{
-    Env, Explorer, Meta, Model, Observation, Planner, PlannerSpec, PluginError, PluginResult, Step,
+    Env, Explorer, Meta, Model, ObsBuffers, Planner, PlannerSpec, PluginError, PluginResult, Step,
 };

@@ -324,8 +324,10 @@ pub trait Planner: Sized + 'static {
     }
 }
 
-/// Host buffers for one observation; `None` where the host does not want that part.
-pub struct Observation<'a> {
+/// Host buffers an env writes one observation into (`rv_obs_t`); `None` where the host does not
+/// want that part. (The step API's `reverie::Observation` is the other direction: what a caller
+/// hands an agent.)
+pub struct ObsBuffers<'a> {
     /// `H * W * C` bytes, row-major HWC.
     pub pixels: Option<&'a mut [u8]>,
     /// `state_dim` floats.
@@ -357,9 +359,9 @@ pub trait Env: Sized + 'static {
     /// The spec; fixed for the instance's life (`struct_size` is filled by the SDK).
     fn spec(&self) -> RvEnvSpec;
     /// Starts an episode and writes the first observation.
-    fn reset(&mut self, obs: &mut Observation<'_>) -> PluginResult<()>;
+    fn reset(&mut self, obs: &mut ObsBuffers<'_>) -> PluginResult<()>;
     /// Applies a validated action and writes the next observation.
-    fn step(&mut self, action: &[f32], obs: &mut Observation<'_>) -> PluginResult<Step>;
+    fn step(&mut self, action: &[f32], obs: &mut ObsBuffers<'_>) -> PluginResult<Step>;
     /// Serialises the state.
     fn save(&self) -> PluginResult<Vec<u8>> {
         Err(PluginError::unsupported("save"))

@@ -1,7 +1,7 @@
 //! The thin ABI layer: [`DmcEnv`] behind `reverie_sdk::Env`, exported as `rv_plugin_entry`.
 
 use reverie_sdk::{
-    Env, Meta, Observation, PluginError, PluginResult, RvEnvSpec, Step, RV_ERR_CONFIG,
+    Env, Meta, ObsBuffers, PluginError, PluginResult, RvEnvSpec, Step, RV_ERR_CONFIG,
     RV_ERR_INTERNAL, RV_ERR_INVALID_ARGUMENT, RV_ERR_IO, RV_ERR_NON_FINITE, RV_ERR_STATE,
 };
 
@@ -25,7 +25,7 @@ impl From<DmcError> for PluginError {
 /// The plugin type the SDK's shims drive.
 pub struct DmcPlugin(pub DmcEnv);
 
-fn obs_out<'a>(obs: &'a mut Observation<'_>) -> ObsOut<'a> {
+fn obs_out<'a>(obs: &'a mut ObsBuffers<'_>) -> ObsOut<'a> {
     ObsOut {
         pixels: obs.pixels.as_deref_mut(),
         state: obs.state.as_deref_mut(),
@@ -67,11 +67,11 @@ impl Env for DmcPlugin {
         }
     }
 
-    fn reset(&mut self, obs: &mut Observation<'_>) -> PluginResult<()> {
+    fn reset(&mut self, obs: &mut ObsBuffers<'_>) -> PluginResult<()> {
         Ok(self.0.reset(obs_out(obs))?)
     }
 
-    fn step(&mut self, action: &[f32], obs: &mut Observation<'_>) -> PluginResult<Step> {
+    fn step(&mut self, action: &[f32], obs: &mut ObsBuffers<'_>) -> PluginResult<Step> {
         let out = self.0.step(action, obs_out(obs))?;
         Ok(Step {
             reward: out.reward as f32,

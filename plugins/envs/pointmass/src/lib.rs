@@ -8,7 +8,7 @@
 //! episode, so a policy must read it from the observation. The frame shows the target as a green
 //! disc and the mass as a larger bright amber disc on top (README: why the mass is drawn large).
 
-use reverie_sdk::{Env, Meta, Observation, PluginError, PluginResult, RvEnvSpec, Step};
+use reverie_sdk::{Env, Meta, ObsBuffers, PluginError, PluginResult, RvEnvSpec, Step};
 use serde::Deserialize;
 
 const DT: f32 = 0.05;
@@ -121,7 +121,7 @@ impl PointMass {
         (self.pos[0] - self.target[0]).powi(2) + (self.pos[1] - self.target[1]).powi(2)
     }
 
-    fn observe(&self, obs: &mut Observation<'_>) {
+    fn observe(&self, obs: &mut ObsBuffers<'_>) {
         if let Some(s) = obs.state.as_deref_mut() {
             s.copy_from_slice(&[
                 self.pos[0],
@@ -192,7 +192,7 @@ impl Env for PointMass {
         }
     }
 
-    fn reset(&mut self, obs: &mut Observation<'_>) -> PluginResult<()> {
+    fn reset(&mut self, obs: &mut ObsBuffers<'_>) -> PluginResult<()> {
         let r = &mut self.rng;
         self.pos = [uniform(r, -0.8, 0.8), uniform(r, -0.8, 0.8)];
         self.target = [uniform(r, -0.6, 0.6), uniform(r, -0.6, 0.6)];
@@ -202,7 +202,7 @@ impl Env for PointMass {
         Ok(())
     }
 
-    fn step(&mut self, action: &[f32], obs: &mut Observation<'_>) -> PluginResult<Step> {
+    fn step(&mut self, action: &[f32], obs: &mut ObsBuffers<'_>) -> PluginResult<Step> {
         if self.t >= self.cfg.max_steps {
             return Err(PluginError::invalid("the episode is over; call reset"));
         }
@@ -264,7 +264,7 @@ mod tests {
 
     fn run_episode(env: &mut PointMass, policy: impl Fn(&[f32]) -> [f32; 2]) -> f32 {
         let mut state = [0f32; STATE_DIM];
-        env.reset(&mut Observation {
+        env.reset(&mut ObsBuffers {
             pixels: None,
             state: Some(&mut state),
         })
@@ -275,7 +275,7 @@ mod tests {
             let s = env
                 .step(
                     &a,
-                    &mut Observation {
+                    &mut ObsBuffers {
                         pixels: None,
                         state: Some(&mut state),
                     },
@@ -317,12 +317,12 @@ mod tests {
         })
         .unwrap();
         let (mut sa, mut sb) = ([0f32; STATE_DIM], [0f32; STATE_DIM]);
-        a.reset(&mut Observation {
+        a.reset(&mut ObsBuffers {
             pixels: None,
             state: Some(&mut sa),
         })
         .unwrap();
-        b.reset(&mut Observation {
+        b.reset(&mut ObsBuffers {
             pixels: None,
             state: Some(&mut sb),
         })
@@ -331,7 +331,7 @@ mod tests {
         let blob = a.save().unwrap();
         a.step(
             &[0.5, -0.5],
-            &mut Observation {
+            &mut ObsBuffers {
                 pixels: None,
                 state: Some(&mut sa),
             },
@@ -340,7 +340,7 @@ mod tests {
         b.load(&blob).unwrap();
         b.step(
             &[0.5, -0.5],
-            &mut Observation {
+            &mut ObsBuffers {
                 pixels: None,
                 state: Some(&mut sb),
             },
@@ -358,7 +358,7 @@ mod tests {
     fn frame_shows_mass_and_target() {
         let mut env = PointMass::new(Config::default()).unwrap();
         let mut px = vec![0u8; 64 * 64 * 3];
-        env.reset(&mut Observation {
+        env.reset(&mut ObsBuffers {
             pixels: Some(&mut px),
             state: None,
         })

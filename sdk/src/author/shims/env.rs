@@ -5,7 +5,7 @@ use super::{
 };
 use crate::abi::*;
 use crate::author::tensor::check_stamp;
-use crate::author::{check_action, first_non_finite, Env, Observation, PluginError, PluginResult};
+use crate::author::{check_action, first_non_finite, Env, ObsBuffers, PluginError, PluginResult};
 use core::ffi::c_char;
 
 unsafe extern "C" fn env_create<T: Env>(
@@ -39,10 +39,10 @@ unsafe extern "C" fn env_spec<T: Env>(inst: *const RvInstance, out: *mut RvEnvSp
 ///
 /// # Safety
 /// `obs` must be NULL or a stamped `rv_obs_t` whose non-NULL buffers are sized by `spec`.
-unsafe fn observation<'a>(obs: *const RvObs, spec: &RvEnvSpec) -> PluginResult<Observation<'a>> {
+unsafe fn observation<'a>(obs: *const RvObs, spec: &RvEnvSpec) -> PluginResult<ObsBuffers<'a>> {
     // SAFETY: NULL or a readable rv_obs_t (the caller).
     let Some(o) = (unsafe { obs.as_ref() }) else {
-        return Ok(Observation {
+        return Ok(ObsBuffers {
             pixels: None,
             state: None,
         });
@@ -55,10 +55,10 @@ unsafe fn observation<'a>(obs: *const RvObs, spec: &RvEnvSpec) -> PluginResult<O
     let nstate = spec.state_dim as usize;
     let state = (!o.state.is_null() && nstate > 0)
         .then(|| unsafe { core::slice::from_raw_parts_mut(o.state, nstate) });
-    Ok(Observation { pixels, state })
+    Ok(ObsBuffers { pixels, state })
 }
 
-fn check_state_finite(obs: &Observation<'_>) -> PluginResult<()> {
+fn check_state_finite(obs: &ObsBuffers<'_>) -> PluginResult<()> {
     if let Some(s) = obs.state.as_deref() {
         if let Some(i) = first_non_finite(s) {
             return Err(PluginError::new(
