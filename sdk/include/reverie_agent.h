@@ -74,7 +74,7 @@ typedef struct rv_agent_options_t {
   const char *device;
 } rv_agent_options_t;
 
-// An open agent: a generation-checked handle, `(generation << 32) | slot`; 0 is never valid.
+// An open agent: a generation-checked handle, `(generation << 32) | index`; 0 is never valid.
 typedef uint64_t rv_agent_t;
 
 // One step's observations, caller-owned, read during the call only. Give the part the agent's

@@ -4,8 +4,8 @@
 //! `libreverie_c.a` behind `sdk/include/reverie_agent.h`, which cbindgen generates from this file
 //! (so each doc comment below is the header's: what, return, ownership, thread rule).
 //!
-//! Agents live in one global table of slots. A handle is `(generation << 32) | index`; closing
-//! bumps the slot's generation, so a stale or made-up handle is an error, never a dangling
+//! Agents live in one global handle table (rows of `TableRow`). A handle is
+//! `(generation << 32) | index`; closing bumps the row's generation, so a stale or made-up handle is an error, never a dangling
 //! pointer. Each agent sits behind its own mutex, taken with `try_lock`: an overlapping call
 //! returns `RV_ERR_BUSY`. What never changes after open (spec, bounds, ids) sits beside the mutex
 //! and is read without it. Every entry point runs inside `catch_unwind`; a panic poisons the agent.
@@ -29,7 +29,7 @@ use reverie_sdk::abi::{
     RV_ERR_NON_FINITE, RV_ERR_PANIC, RV_ERR_STATE, RV_OK,
 };
 
-/// An open agent: a generation-checked handle, `(generation << 32) | slot`; 0 is never valid.
+/// An open agent: a generation-checked handle, `(generation << 32) | index`; 0 is never valid.
 pub type RvAgentHandle = u64;
 
 /// Another call on the same agent was in progress (calls on one agent must be serialised);
@@ -193,18 +193,20 @@ struct Cell {
     poisoned: Option<String>,
 }
 
-struct Slot {
+/// One row of the handle table (not an environment slot of a batch agent, which the step API's
+/// `slot` arguments mean): the generation its next handle carries and the agent, while open.
+struct TableRow {
     generation: u32,
     entry: Option<Arc<Entry>>,
 }
 
 struct Table {
-    slots: Vec<Slot>,
+    rows: Vec<TableRow>,
     free: Vec<u32>,
 }
 
 static TABLE: Mutex<Table> = Mutex::new(Table {
-    slots: Vec::new(),
+    rows: Vec::new(),
     free: Vec::new(),
 });
 
@@ -226,25 +228,25 @@ impl Table {
         let index = match self.free.pop() {
             Some(i) => i,
             None => {
-                let i = u32::try_from(self.slots.len()).map_err(|_| {
+                let i = u32::try_from(self.rows.len()).map_err(|_| {
                     Failure::new(RV_ERR_INTERNAL, "rv_agent_open: 2^32 agents open")
                 })?;
-                self.slots.push(Slot {
+                self.rows.push(TableRow {
                     generation: 1,
                     entry: None,
                 });
                 i
             }
         };
-        let slot = &mut self.slots[index as usize];
-        slot.entry = Some(entry);
-        Ok(u64::from(slot.generation) << 32 | u64::from(index))
+        let row = &mut self.rows[index as usize];
+        row.entry = Some(entry);
+        Ok(u64::from(row.generation) << 32 | u64::from(index))
     }
 
-    /// The slot index of a live handle, or the reason it is not one.
+    /// The row index of a live handle, or the reason it is not one.
     fn index(&self, func: &str, h: RvAgentHandle) -> Result<usize, Failure> {
         let (generation, index) = ((h >> 32) as u32, (h & 0xffff_ffff) as usize);
-        match self.slots.get(index) {
+        match self.rows.get(index) {
             Some(s) if generation != 0 && s.generation == generation && s.entry.is_some() => {
                 Ok(index)
             }
@@ -263,19 +265,19 @@ impl Table {
     fn get(&self, func: &str, h: RvAgentHandle) -> Result<Arc<Entry>, Failure> {
         let i = self.index(func, h)?;
         Ok(Arc::clone(
-            self.slots[i]
+            self.rows[i]
                 .entry
                 .as_ref()
                 .expect("index() checked the entry"),
         ))
     }
 
-    /// Frees the slot of a live handle; a slot whose generation would wrap is retired instead.
+    /// Frees the row of a live handle; a row whose generation would wrap is retired instead.
     fn remove(&mut self, index: usize) {
-        let slot = &mut self.slots[index];
-        slot.entry = None;
-        if slot.generation < u32::MAX {
-            slot.generation += 1;
+        let row = &mut self.rows[index];
+        row.entry = None;
+        if row.generation < u32::MAX {
+            row.generation += 1;
             self.free.push(index as u32);
         }
     }
@@ -290,7 +292,7 @@ fn record(entry: Option<&Entry>, f: Failure) -> RvStatus {
     if let Some(e) = entry {
         lock(&e.error).clone_from(&f.message);
     }
-    // At thread teardown the slot may be gone; the status still tells the caller.
+    // At thread teardown the thread-local may be gone; the status still tells the caller.
     let _ = THREAD_ERROR.try_with(|t| *t.borrow_mut() = f.message);
     f.status
 }
@@ -926,7 +928,7 @@ pub extern "C" fn rv_agent_close(h: RvAgentHandle) -> RvStatus {
         let agent = {
             let mut table = lock(&TABLE);
             let index = table.index(F, h)?;
-            let entry = Arc::clone(table.slots[index].entry.as_ref().expect("a live slot"));
+            let entry = Arc::clone(table.rows[index].entry.as_ref().expect("a live row"));
             let agent = match entry.cell.try_lock() {
                 Ok(mut cell) => cell.agent.take(),
                 Err(TryLockError::WouldBlock) => {
@@ -943,7 +945,7 @@ pub extern "C" fn rv_agent_close(h: RvAgentHandle) -> RvStatus {
             table.remove(index);
             agent
         };
-        // Dropped outside the locks; a panic in its Drop is caught below, the slot already free.
+        // Dropped outside the locks; a panic in its Drop is caught below, the row already free.
         drop(agent);
         Ok(())
     });
