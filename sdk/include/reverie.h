@@ -318,7 +318,9 @@ typedef struct rv_planner_spec_t {
 } rv_planner_spec_t;
 
 // The host's world model as a planner sees it, valid during one `plan` call. Both callbacks start
-// from the host's current belief state and are [instance-serial] with the planner's call.
+// from the host's current belief state and are [instance-serial] with the planner's call. The
+// model contract in full (each call's meaning, errors, the budget) is written once, in the Rust
+// SDK's docs of `reverie_sdk::Model`.
 typedef struct rv_model_t {
   // `sizeof(rv_model_t)`.
   uint32_t struct_size;

@@ -387,7 +387,9 @@ pub struct RvPlannerSpec {
 }
 
 /// The host's world model as a planner sees it, valid during one `plan` call. Both callbacks start
-/// from the host's current belief state and are [instance-serial] with the planner's call.
+/// from the host's current belief state and are [instance-serial] with the planner's call. The
+/// model contract in full (each call's meaning, errors, the budget) is written once, in the Rust
+/// SDK's docs of `reverie_sdk::Model`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug)]
 pub struct RvModel {

@@ -1,5 +1,5 @@
 //! The learner's world model as a planner plugin sees it (`PlanningModel`, behind the ABI's
-//! `rv_model_t`): both calls start from the current posterior state and roll the prior with
+//! `rv_model_t`; the contract is documented once, on `reverie_sdk::Model`): both calls start from the current posterior state and roll the prior with
 //! sampled latents, without gradients.
 //!
 //! * `evaluate` scores action sequences [n, H, A] as Dyna-MPC does (reference notes §10):

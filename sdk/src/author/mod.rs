@@ -206,7 +206,33 @@ pub struct PlannerSpec {
     pub seed: u64,
 }
 
-/// The host's model callbacks during one `plan` call.
+/// The host's model callbacks during one `plan` call: the **model contract**, documented here once.
+///
+/// Three names meet this contract, one per side: this type is a Rust planner's view of the C
+/// struct `rv_model_t` ([`RvModel`]); the host implements it as `reverie::plugin::PlanningModel`
+/// (its planner wrapper bridges that trait into `rv_model_t`, and the learner's world model in
+/// `runtime/src/train/plan.rs` is the implementation); `reverie_planner_common::PlanModel` is the
+/// shipped CEM core's trait over this type, so that the core also runs on a Rust toy in tests.
+///
+/// - **What it is.** The host's world model, from its current belief state (the posterior after the
+///   last observation), for the duration of one `plan` call only. A planner never links the model,
+///   keeps no pointer into it past the call, and sees only actions and returns.
+/// - **`action_dim`** A: the size of every action; the host checks it equals the planner's.
+/// - **`evaluate(actions [n, H, A]) -> returns [n]`**: imagines each of the `n` action sequences
+///   from the current state and scores it, higher is better (imagined reward plus a bootstrapped
+///   value; reverie's learner returns the λ-return R₁ with the slow critic, or the reward sum
+///   without a value, `finetune.planner_value = false`). Calls do not move the belief state:
+///   each starts from the same state.
+/// - **`policy_rollout(n, H, sample) -> actions [n, H, A]`**: the host policy's actions along `n`
+///   imagined trajectories of H steps (`sample`: sampled, else the policy mean), e.g. proposals or
+///   a fallback when no search fits the budget.
+/// - **`budget`**: the wall time the `plan` call may take from its start (`rv_model_t.budget_ns`,
+///   0 or a host older than the field: none); an anytime planner stops refining before an
+///   iteration that would end past it and returns its best plan so far.
+/// - **Errors and threads.** A failing callback returns a status (here [`PluginError`] with
+///   `RV_ERR_HOST`); the planner should return it, and the host appends its own message to the
+///   planner's error. Callbacks run on the thread of the `plan` call (the ABI's instance-serial
+///   rule); this type checks the buffer sizes before a call crosses.
 pub struct Model<'a> {
     raw: &'a RvModel,
 }

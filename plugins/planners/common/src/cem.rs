@@ -40,6 +40,7 @@ use crate::rng::{PlannerNoise, PlannerRng};
 use crate::CemConfig;
 
 /// The host model as the core sees it: the SDK's [`Model`] in the plugins, a Rust toy in tests.
+/// Its calls mean what the model contract on [`Model`] says (documented there once).
 pub trait PlanModel {
     /// Action size.
     fn action_dim(&self) -> usize;

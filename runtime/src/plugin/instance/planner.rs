@@ -7,11 +7,13 @@ use core::ffi::c_void;
 use reverie_sdk::*;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
-/// The host's world model as a planner uses it.
+/// The host's world model as a planner uses it: the host's side of the model contract, which
+/// the SDK documents once on `reverie_sdk::Model` (what each call means, shapes, errors, budget).
+/// [`Planner::plan`] bridges it into the ABI's `rv_model_t` and passes the budget itself.
 pub trait PlanningModel {
     /// Action size A.
     fn action_dim(&self) -> usize;
-    /// Scores `actions` `[n, horizon, A]` into `returns` `[n]`.
+    /// Scores `actions` `[n, horizon, A]` into `returns` `[n]` (higher is better).
     fn evaluate(
         &mut self,
         actions: &[f32],
