@@ -30,7 +30,8 @@ pub struct Score {
     pub value: bool,
 }
 
-/// The weights a planner's model calls read, and the buffers of those calls.
+/// The weights a planner's model calls read, and the buffers of those calls: the whole model of
+/// `evaluate` and `policy_rollout`, of which [`ImagNet`] (the prior step) is one part.
 pub struct ImagineNet {
     pub prior: ImagNet,
     pub reward: MlpNet,

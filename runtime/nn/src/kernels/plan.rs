@@ -308,7 +308,10 @@ impl DeterNet {
     }
 }
 
-/// The RSSM prior step and the heads on the host.
+/// The RSSM prior step on the host: the transition ([`DeterNet`]) and the prior head that gives
+/// the next one-hot sample ([`ImagNet::prior_step`]). A building block only, not
+/// [`super::imagine::ImagineNet`], the planner's whole model (this prior, the reward, critic and
+/// actor, and the buffers of its calls).
 #[derive(Clone, Debug)]
 pub struct ImagNet {
     pub trans: DeterNet,
