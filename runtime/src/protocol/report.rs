@@ -301,11 +301,11 @@ fn zero_shot_section(
     }
     writeln!(
         md,
-        "
-## Zero-shot vs fine-tuned MPC (mean ± std over seeds)
-
-The paper's Figure 6:          fine-tunes planning with `{ZERO_SHOT_PLANNER}` on the snapshot's reward head (fitted          to the primal task's reward during pre-training, on stop-gradient features) without          values. Zero-shot: the evaluation at frame 0, before any update; fine-tuned: the final          evaluation.
-"
+        "\n## Zero-shot vs fine-tuned MPC (mean ± std over seeds)\n\nThe paper's Figure 6: \
+         fine-tunes planning with `{ZERO_SHOT_PLANNER}` on the snapshot's reward head (fitted to \
+         the primal task's reward during pre-training, on stop-gradient features) without \
+         values. Zero-shot: the evaluation at frame 0, before any update; fine-tuned: the final \
+         evaluation.\n"
     )?;
     writeln!(
         md,

@@ -259,7 +259,7 @@ pub fn plot_groups(
     series: &[GroupSeries],
 ) -> Result<()> {
     let text = font_available();
-    let w = (260 + 170 * groups.len() as u32).max(640);
+    let w = (260 + 170 * groups.len() as u32).max(900);
     let root = BitMapBackend::new(path, (w, 460)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
     let root = if text {
