@@ -578,8 +578,8 @@ fn w4(a: &Args, mode: &str) -> Result<()> {
     report(mode, "w4_plan", &tag, macs, &ts);
     if mode == "fast" {
         // The no-autograd planner (kernels::plan) on the same weights and random stream.
-        use reverie_nn::kernels::plan::{onehot_indices, ImagNet, MlpNet, MppiConfig, MppiLoop};
-        let net = ImagNet::new(
+        use reverie_nn::kernels::plan::{onehot_indices, MlpNet, MppiConfig, MppiLoop, PriorNet};
+        let net = PriorNet::new(
             &rssm.img_in,
             &rssm.cell,
             &rssm.img_out,

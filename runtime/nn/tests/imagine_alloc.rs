@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use candle_core::Device;
 use reverie_nn::kernels::act::ActorNet;
 use reverie_nn::kernels::imagine::{ImagineNet, Score};
-use reverie_nn::kernels::plan::{ImagNet, MlpNet};
+use reverie_nn::kernels::plan::{MlpNet, PriorNet};
 use reverie_nn::{Linear, LnGru, Mlp, ParamStore, Rng, Vb};
 
 struct Counting;
@@ -56,7 +56,7 @@ fn model_calls_do_not_allocate_once_grown() {
     let actor = Mlp::new(&mut vb.pp("a"), g * cl + d, units, 2, None).unwrap();
     let mean = Linear::new(&mut vb.pp("am"), units, a, true).unwrap();
     let std = Linear::new(&mut vb.pp("as"), units, a, true).unwrap();
-    let prior = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl).unwrap();
+    let prior = PriorNet::new(&img_in, &cell, &img_out, &img_dist, g, cl).unwrap();
     let actor = ActorNet::new(&actor, &mean, &std, 0.1).unwrap();
     let (reward, critic) = (MlpNet::new(&head).unwrap(), MlpNet::new(&head).unwrap());
     let mut net = ImagineNet::new(prior, reward, critic, actor);

@@ -4,7 +4,7 @@
 use candle_core::{Device, Result, Tensor};
 use reverie_nn::kernels::act::{ActLatent, ActLayers, ActNet, ActorNet, EncoderLayers};
 use reverie_nn::kernels::imagine::ImagineNet;
-use reverie_nn::kernels::plan::{ImagNet, MlpNet};
+use reverie_nn::kernels::plan::{MlpNet, PriorNet};
 use reverie_nn::kernels::{self, with_f32};
 use reverie_nn::norm::StreamNorm;
 use reverie_nn::{Adam, Mlp, Noise, ParamStore, Precision, Rng, Vb};
@@ -626,8 +626,14 @@ impl Dreamer {
                 }
                 None => {
                     let (groups, classes) = (r.cfg.stoch, r.cfg.discrete);
-                    let prior =
-                        ImagNet::new(&r.img_in, &r.cell, &r.img_out, &r.img_dist, groups, classes)?;
+                    let prior = PriorNet::new(
+                        &r.img_in,
+                        &r.cell,
+                        &r.img_out,
+                        &r.img_dist,
+                        groups,
+                        classes,
+                    )?;
                     let actor = ActorNet::new(&actor.mlp, &actor.mean, &actor.std, min_std)?;
                     let reward = MlpNet::new(&self.wm_frozen.reward)?;
                     let critic = MlpNet::new(critic)?;

@@ -18,7 +18,7 @@
 use candle_core::{bail, Result};
 
 use super::act::{ActorNet, ActorScratch};
-use super::plan::{ImagNet, MlpNet, PriorScratch};
+use super::plan::{MlpNet, PriorNet, PriorScratch};
 use crate::rng::Rng;
 
 /// How [`ImagineNet::evaluate`] scores a rollout: the λ-return R₁ with discount `gamma` and
@@ -31,9 +31,9 @@ pub struct Score {
 }
 
 /// The weights a planner's model calls read, and the buffers of those calls: the whole model of
-/// `evaluate` and `policy_rollout`, of which [`ImagNet`] (the prior step) is one part.
+/// `evaluate` and `policy_rollout`, of which [`PriorNet`] (the prior step) is one part.
 pub struct ImagineNet {
-    pub prior: ImagNet,
+    pub prior: PriorNet,
     pub reward: MlpNet,
     /// The slow critic (the value that bootstraps `evaluate`).
     pub critic: MlpNet,
@@ -57,7 +57,7 @@ pub struct ImagineNet {
 }
 
 impl ImagineNet {
-    pub fn new(prior: ImagNet, reward: MlpNet, critic: MlpNet, actor: ActorNet) -> Self {
+    pub fn new(prior: PriorNet, reward: MlpNet, critic: MlpNet, actor: ActorNet) -> Self {
         ImagineNet {
             prior,
             reward,

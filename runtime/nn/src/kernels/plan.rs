@@ -1,6 +1,6 @@
 //! An inference path with no autograd for Dyna-MPC-shaped planning.
 //!
-//! Its building blocks ([`Dense`], [`DeterNet`], [`ImagNet::prior_step`], [`MlpNet`]) are what
+//! Its building blocks ([`Dense`], [`DeterNet`], [`PriorNet::prior_step`], [`MlpNet`]) are what
 //! the acting engine ([`super::act`]) and the planner plugins' model calls
 //! ([`super::imagine`]) run on. [`MppiLoop`] is the W4 workload (BENCHMARKS.md,
 //! "Workloads W1–W4") on them, the loop that benchmark times against its
@@ -309,17 +309,17 @@ impl DeterNet {
 }
 
 /// The RSSM prior step on the host: the transition ([`DeterNet`]) and the prior head that gives
-/// the next one-hot sample ([`ImagNet::prior_step`]). A building block only, not
+/// the next one-hot sample ([`PriorNet::prior_step`]). A building block only, not
 /// [`super::imagine::ImagineNet`], the planner's whole model (this prior, the reward, critic and
 /// actor, and the buffers of its calls).
 #[derive(Clone, Debug)]
-pub struct ImagNet {
+pub struct PriorNet {
     pub trans: DeterNet,
     pub img_out: Dense,
     pub img_dist: Dense,
 }
 
-/// The scratch of one prior step over m rows ([`ImagNet::prior_step`]).
+/// The scratch of one prior step over m rows ([`PriorNet::prior_step`]).
 #[derive(Clone, Debug, Default)]
 pub struct PriorScratch {
     rows: usize,
@@ -333,14 +333,14 @@ pub struct PriorScratch {
 
 impl PriorScratch {
     /// Sized for m rows of `net`.
-    pub fn new(net: &ImagNet, m: usize) -> Self {
+    pub fn new(net: &PriorNet, m: usize) -> Self {
         let mut s = PriorScratch::default();
         s.ensure(net, m);
         s
     }
 
     /// Grows the buffers to m rows (allocates only when m exceeds every earlier size).
-    pub fn ensure(&mut self, net: &ImagNet, m: usize) {
+    pub fn ensure(&mut self, net: &PriorNet, m: usize) {
         if m <= self.rows {
             return;
         }
@@ -356,7 +356,7 @@ impl PriorScratch {
     }
 }
 
-impl ImagNet {
+impl PriorNet {
     pub fn new(
         img_in: &Linear,
         cell: &LnGru,
@@ -365,7 +365,7 @@ impl ImagNet {
         groups: usize,
         classes: usize,
     ) -> Result<Self> {
-        Ok(ImagNet {
+        Ok(PriorNet {
             trans: DeterNet::new(img_in, cell, groups, classes)?,
             img_out: Dense::from_linear(img_out)?,
             img_dist: Dense::from_linear(img_dist)?,
@@ -443,9 +443,9 @@ impl ImagNet {
     }
 }
 
-/// The buffers of a prior step's rows ([`ImagNet::prior_step`]).
+/// The buffers of a prior step's rows ([`PriorNet::prior_step`]).
 struct PriorRows<'a> {
-    net: &'a ImagNet,
+    net: &'a PriorNet,
     idx: &'a [u32],
     acts: &'a [f32],
     prev: &'a [f32],
@@ -695,7 +695,7 @@ impl Default for MppiConfig {
 
 /// The W4 benchmark's MPPI loop with its buffers (sized for one config).
 pub struct MppiLoop {
-    pub net: ImagNet,
+    pub net: PriorNet,
     pub reward: MlpNet,
     pub critic: MlpNet,
     pub cfg: MppiConfig,
@@ -712,7 +712,7 @@ pub struct MppiLoop {
 }
 
 impl MppiLoop {
-    pub fn new(net: ImagNet, reward: MlpNet, critic: MlpNet, cfg: MppiConfig) -> Self {
+    pub fn new(net: PriorNet, reward: MlpNet, critic: MlpNet, cfg: MppiConfig) -> Self {
         let (n, h) = (cfg.candidates, cfg.horizon);
         let units = reward.units().max(critic.units());
         let t = &net.trans;
@@ -876,7 +876,7 @@ mod tests {
         (g, cl, d, hid, a): (usize, usize, usize, usize, usize),
         units: usize,
         layers: usize,
-    ) -> Result<(ImagNet, Mlp)> {
+    ) -> Result<(PriorNet, Mlp)> {
         let dev = Device::Cpu;
         let mut rng = Rng::new(seed);
         let mut store = ParamStore::new();
@@ -886,7 +886,7 @@ mod tests {
         let img_out = Linear::new(&mut vb.pp("o"), d, hid, true)?;
         let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
         let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, units, layers, Some(1))?;
-        let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
+        let net = PriorNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
         Ok((net, reward))
     }
 
@@ -903,7 +903,7 @@ mod tests {
         let img_out = Linear::new(&mut vb.pp("o"), d, hid, true)?;
         let img_dist = Linear::new(&mut vb.pp("d"), hid, g * cl, true)?;
         let reward = Mlp::new(&mut vb.pp("r"), g * cl + d, units, 3, Some(1))?;
-        let net = ImagNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
+        let net = PriorNet::new(&img_in, &cell, &img_out, &img_dist, g, cl)?;
         let cfg = MppiConfig {
             candidates: n,
             horizon: 1,
