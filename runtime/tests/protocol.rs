@@ -67,6 +67,18 @@ const PRE: &str = "pretrain/pointmass-random-s1";
 const SNAP: &str = "finetune/reach-random@1000-snapshot-actor-s1";
 const SCRATCH: &str = "finetune/reach-scratch-actor-s1";
 
+/// `reverie protocol status <root>`'s output.
+fn study_status(root: &Path) -> String {
+    ok(
+        reverie()
+            .args(["protocol", "status"])
+            .arg(root)
+            .output()
+            .unwrap(),
+        "status",
+    )
+}
+
 fn rows(root: &Path) -> Vec<Row> {
     Table::new(&root.join("results.csv")).rows().unwrap()
 }
@@ -135,14 +147,7 @@ fn the_local_runner_skips_done_runs_and_resumes_killed_ones() {
             );
         }
     }
-    let status = ok(
-        reverie()
-            .args(["protocol", "status"])
-            .arg(&a)
-            .output()
-            .unwrap(),
-        "status",
-    );
+    let status = study_status(&a);
     assert!(status.contains("3 runs: 3 done"), "{status}");
 
     // Again: nothing is redone and the table is untouched.
@@ -202,14 +207,7 @@ fn the_local_runner_skips_done_runs_and_resumes_killed_ones() {
         rows(&b).iter().all(|r| r.id != SNAP),
         "{SNAP} has a row though it was killed at {killed_at} frames"
     );
-    let status = ok(
-        reverie()
-            .args(["protocol", "status"])
-            .arg(&b)
-            .output()
-            .unwrap(),
-        "status after the kill",
-    );
+    let status = study_status(&b);
     let line = status.lines().find(|l| l.contains(SNAP)).unwrap();
     assert!(line.starts_with("partial"), "{line}");
     let out = ok(
@@ -261,14 +259,7 @@ fn a_failed_pretraining_blocks_only_its_finetunes() {
     let done = rows(&root);
     assert_eq!(done.len(), 1);
     assert_eq!(done[0].id, SCRATCH);
-    let status = ok(
-        reverie()
-            .args(["protocol", "status"])
-            .arg(&root)
-            .output()
-            .unwrap(),
-        "status",
-    );
+    let status = study_status(&root);
     assert!(status.contains("1 done"), "{status}");
     assert!(
         status
@@ -316,7 +307,7 @@ const TINY: &[&str] = &[
 
 #[test]
 fn oracle_analyses_discrepancy_and_intrinsic_rewards() {
-    use reverie::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Model};
+    use reverie::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Learner};
     let tmp = tempfile::tempdir().unwrap();
     let dir = |n: &str| tmp.path().join(n);
     let run = |args: &[&str], extra: &[&str], what: &str| {
@@ -380,7 +371,7 @@ fn oracle_analyses_discrepancy_and_intrinsic_rewards() {
     finetune(&drifting, false);
 
     // The frozen decoder is the snapshot's, bit for bit; the encoder trained.
-    let (p, f) = (Model::open(&snap).unwrap(), Model::open(&ft).unwrap());
+    let (p, f) = (Learner::open(&snap).unwrap(), Learner::open(&ft).unwrap());
     let (pp, fp) = (
         p.dreamer.parameters().unwrap(),
         f.dreamer.parameters().unwrap(),

@@ -511,13 +511,13 @@ fn discrepancy(
     episodes: usize,
     seed: u64,
 ) -> Result<()> {
-    use crate::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Model};
+    use crate::protocol::analysis::{dynamics_discrepancy, oracle_episodes, Learner};
     use crate::protocol::scores::mean_std;
     if episodes == 0 {
         bail!("--episodes 0: give at least one oracle episode");
     }
-    let pt = Model::open(pretrained)?;
-    let ft = Model::open(finetuned)?;
+    let pt = Learner::open(pretrained)?;
+    let ft = Learner::open(finetuned)?;
     if !ft.cfg.agent.model.freeze_decoder {
         bail!(
             "{} was fine-tuned with its decoder training, so its latent space may have drifted \
@@ -546,15 +546,15 @@ fn discrepancy(
 }
 
 fn intrinsic(cli: &Cli, snapshot: &Path, oracle: &Path, episodes: usize, seed: u64) -> Result<()> {
-    use crate::protocol::analysis::{intrinsic_rewards, oracle_episodes, Model};
+    use crate::protocol::analysis::{intrinsic_rewards, oracle_episodes, Learner};
     use crate::protocol::scores::mean_std;
     if episodes == 0 {
         bail!("--episodes 0: give at least one oracle episode");
     }
-    let pt = Model::open(snapshot)?;
+    let pt = Learner::open(snapshot)?;
     let registry = cli.registry()?;
     // The oracle's own env and task (its checkpoint's config).
-    let (env, env_config) = Model::open(oracle)?.cfg.env_plugin()?;
+    let (env, env_config) = Learner::open(oracle)?.cfg.env_plugin()?;
     let eps = oracle_episodes(&registry, oracle, &env, &env_config, episodes, seed)?;
     let (id, r) = intrinsic_rewards(&registry, snapshot, &pt, &eps, seed)?;
     let (m, s) = mean_std(&r);

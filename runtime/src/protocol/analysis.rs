@@ -30,7 +30,7 @@ use crate::train::obs::batch_tensors;
 use crate::train::Config;
 
 /// A checkpoint's learner, for reading its world model.
-pub struct Model {
+pub struct Learner {
     pub file: PathBuf,
     pub cfg: Config,
     pub obs: ObsSpace,
@@ -38,9 +38,9 @@ pub struct Model {
     pub dreamer: Dreamer,
 }
 
-impl Model {
+impl Learner {
     /// Opens a checkpoint (an `agent.safetensors`, its folder, or a run folder: its newest).
-    pub fn open(path: &Path) -> Result<Model> {
+    pub fn open(path: &Path) -> Result<Learner> {
         let file = resolve_checkpoint(path).map_err(|e| anyhow::anyhow!("{e}"))?;
         let name = file.display().to_string();
         let loaded = checkpoint::load(&file)?;
@@ -59,7 +59,7 @@ impl Model {
         dreamer
             .load_parameters(&loaded.tensors)
             .with_context(|| name.clone())?;
-        Ok(Model {
+        Ok(Learner {
             file,
             cfg,
             obs,
@@ -176,8 +176,8 @@ fn js_per_step(p: &Tensor, q: &Tensor) -> Result<Vec<f64>> {
 /// Paper Eq. 1 on each episode: the mean per-step JS divergence (nats) of the fine-tuned and the
 /// pre-trained prior from the fine-tuned posterior along the episode.
 pub fn dynamics_discrepancy(
-    pt: &Model,
-    ft: &Model,
+    pt: &Learner,
+    ft: &Learner,
     episodes: &[Episode],
     seed: u64,
 ) -> Result<Vec<f64>> {
@@ -229,7 +229,7 @@ pub fn dynamics_discrepancy(
 pub fn intrinsic_rewards(
     registry: &Registry,
     snapshot: &Path,
-    pt: &Model,
+    pt: &Learner,
     episodes: &[Episode],
     seed: u64,
 ) -> Result<(String, Vec<f64>)> {
