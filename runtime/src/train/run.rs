@@ -305,6 +305,18 @@ fn check_reward_head(
     Ok(())
 }
 
+/// A checkpoint's stored config. A pre-training stored before `explore.task_reward` existed was
+/// reward-free, so its config without the key resumes with it off rather than with today's
+/// default (on), which would start reading the env's reward mid-run.
+fn stored_config(text: &str) -> Result<Config> {
+    let mut v: serde_json::Value = serde_json::from_str(text)?;
+    if let Some(e) = v.get_mut("explore").and_then(|e| e.as_object_mut()) {
+        e.entry("task_reward")
+            .or_insert(serde_json::Value::Bool(false));
+    }
+    Ok(serde_json::from_value(v)?)
+}
+
 /// The explorer a skill agent's snapshot was pre-trained with (DIAYN, APS), restored from the
 /// snapshot (or fresh with `finetune.init_explorer = false`, quirk Q19): it samples skills during
 /// fine-tuning until it chooses the task's (reference notes §8).
@@ -552,7 +564,7 @@ impl Trainer {
         let cfg = md
             .get("config")
             .context("checkpoint metadata has no `config`")?;
-        Ok(serde_json::from_str(cfg)?)
+        stored_config(cfg)
     }
 
     fn frames(&self) -> u64 {
@@ -1242,6 +1254,20 @@ impl Trainer {
 mod tests {
     use super::*;
     use crate::train::config::FinetuneConfig;
+
+    #[test]
+    fn a_pretraining_stored_before_task_reward_existed_resumes_reward_free() {
+        let pre = crate::protocol::pretrain_config(Config::preset("tiny").unwrap(), "p2e");
+        assert!(pre.explore.as_ref().unwrap().task_reward, "today's default");
+        let mut v = serde_json::to_value(&pre).unwrap();
+        let text = serde_json::to_string(&v).unwrap();
+        assert!(stored_config(&text).unwrap().explore.unwrap().task_reward);
+        v["explore"].as_object_mut().unwrap().remove("task_reward");
+        let old = serde_json::to_string(&v).unwrap();
+        assert!(!stored_config(&old).unwrap().explore.unwrap().task_reward);
+        let plain = serde_json::to_string(&Config::preset("tiny").unwrap()).unwrap();
+        assert!(stored_config(&plain).unwrap().explore.is_none());
+    }
 
     /// An evaluation leaves the planner reset, so the training step after it does not plan on
     /// from the last eval episode's kept mean: its state equals its own state after `reset()`.
