@@ -55,18 +55,41 @@ impl Series {
     }
 }
 
+/// A white PNG canvas of `size` pixels, titled when a font is available.
+fn canvas<'a>(
+    path: &'a Path,
+    size: (u32, u32),
+    title: &str,
+    title_px: u32,
+    text: bool,
+) -> Result<DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>> {
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
+    if !text {
+        return Ok(root);
+    }
+    root.titled(title, ("sans-serif", title_px))
+        .map_err(|e| anyhow!("{e}"))
+}
+
+/// The series labels of a chart, boxed in its upper right corner.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(|e| anyhow!("{e}"))
+}
+
 /// Draws panels (title, y label, series) stacked vertically into one PNG, x = frames.
 pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -> Result<()> {
     let text = font_available();
     let h = 300 * panels.len().max(1) as u32 + if text { 40 } else { 0 };
-    let root = BitMapBackend::new(path, (900, h)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let root = if text {
-        root.titled(title, ("sans-serif", 22))
-            .map_err(|e| anyhow!("{e}"))?
-    } else {
-        root
-    };
+    let root = canvas(path, (900, h), title, 22, text)?;
     let areas = root.split_evenly((panels.len().max(1), 1));
     let colours = [BLUE, RED, GREEN, MAGENTA, CYAN, BLACK];
     for (area, (ylabel, series)) in areas.iter().zip(panels) {
@@ -139,13 +162,7 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[(String, Vec<Series>)]) -
             }
         }
         if text {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .position(SeriesLabelPosition::UpperRight)
-                .draw()
-                .map_err(|e| anyhow!("{e}"))?;
+            legend(&mut chart)?;
         }
     }
     root.present().map_err(|e| anyhow!("{e}"))?;
@@ -166,15 +183,13 @@ pub fn plot_intervals(path: &Path, title: &str, panels: &[(String, Vec<Interval>
     let text = font_available();
     let n = panels.iter().map(|p| p.1.len()).max().unwrap_or(0).max(1);
     let h = 90 + 45 * n as u32;
-    let root =
-        BitMapBackend::new(path, (500 * panels.len().max(1) as u32 + 220, h)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let root = if text {
-        root.titled(title, ("sans-serif", 20))
-            .map_err(|e| anyhow!("{e}"))?
-    } else {
-        root
-    };
+    let root = canvas(
+        path,
+        (500 * panels.len().max(1) as u32 + 220, h),
+        title,
+        20,
+        text,
+    )?;
     let (x0, x1) = panels
         .iter()
         .flat_map(|p| p.1.iter())
@@ -260,14 +275,7 @@ pub fn plot_groups(
 ) -> Result<()> {
     let text = font_available();
     let w = (260 + 170 * groups.len() as u32).max(900);
-    let root = BitMapBackend::new(path, (w, 460)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-    let root = if text {
-        root.titled(title, ("sans-serif", 20))
-            .map_err(|e| anyhow!("{e}"))?
-    } else {
-        root
-    };
+    let root = canvas(path, (w, 460), title, 20, text)?;
     let (y0, y1) = series
         .iter()
         .flat_map(|s| s.values.iter().flatten())
@@ -339,13 +347,7 @@ pub fn plot_groups(
         }
     }
     if text {
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperRight)
-            .draw()
-            .map_err(|e| anyhow!("{e}"))?;
+        legend(&mut chart)?;
     }
     root.present().map_err(|e| anyhow!("{e}"))?;
     Ok(())
