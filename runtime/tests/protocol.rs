@@ -401,7 +401,7 @@ fn oracle_analyses_discrepancy_and_intrinsic_rewards() {
     let registry =
         reverie::plugin::Registry::discover(vec![bin.parent().unwrap().to_path_buf()]).unwrap();
     let (env, cfg) = f.cfg.env_plugin().unwrap();
-    let eps = oracle_episodes(&registry, &oracle, &env, &cfg, 2, 5).unwrap();
+    let eps = oracle_episodes(&registry, &oracle, Some((&env, &cfg)), 2, 5).unwrap();
     assert_eq!(eps.len(), 2);
     assert_eq!(
         eps[0].raw.length, 101,

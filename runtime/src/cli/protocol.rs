@@ -528,7 +528,7 @@ fn discrepancy(
     }
     let (env, env_config) = ft.cfg.env_plugin()?;
     let registry = cli.registry()?;
-    let eps = oracle_episodes(&registry, oracle, &env, &env_config, episodes, seed)?;
+    let eps = oracle_episodes(&registry, oracle, Some((&env, &env_config)), episodes, seed)?;
     let d = dynamics_discrepancy(&pt, &ft, &eps, seed)?;
     let returns: Vec<f64> = eps.iter().map(|e| e.ret).collect();
     let (dm, ds) = mean_std(&d);
@@ -553,9 +553,8 @@ fn intrinsic(cli: &Cli, snapshot: &Path, oracle: &Path, episodes: usize, seed: u
     }
     let pt = Learner::open(snapshot)?;
     let registry = cli.registry()?;
-    // The oracle's own env and task (its checkpoint's config).
-    let (env, env_config) = Learner::open(oracle)?.cfg.env_plugin()?;
-    let eps = oracle_episodes(&registry, oracle, &env, &env_config, episodes, seed)?;
+    // On the oracle's own env and task.
+    let eps = oracle_episodes(&registry, oracle, None, episodes, seed)?;
     let (id, r) = intrinsic_rewards(&registry, snapshot, &pt, &eps, seed)?;
     let (m, s) = mean_std(&r);
     let returns: Vec<f64> = eps.iter().map(|e| e.ret).collect();

@@ -76,13 +76,12 @@ pub struct Episode {
     pub ret: f64,
 }
 
-/// `n` episodes of `oracle` (noise-free actor) on the env `env` with config `env_config`, seeded
-/// `seed`, `seed + 1`, ...
+/// `n` episodes of `oracle` (noise-free actor) on the env `env` (plugin id, config TOML; `None`:
+/// the oracle's own, as trained), seeded `seed`, `seed + 1`, ...
 pub fn oracle_episodes(
     registry: &Registry,
     oracle: &Path,
-    env: &str,
-    env_config: &str,
+    env: Option<(&str, &str)>,
     n: usize,
     seed: u64,
 ) -> Result<Vec<Episode>> {
@@ -96,6 +95,7 @@ pub fn oracle_episodes(
     )
     .map_err(|e| anyhow::anyhow!("the oracle {}: {e}", oracle.display()))?;
     let spec = agent.spec().clone();
+    let (env, env_config) = env.unwrap_or((&spec.env, &spec.env_config));
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
         let mut cfg: toml::Table = toml::from_str(env_config)?;
