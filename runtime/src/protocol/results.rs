@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use super::matrix::{fnv1a, Cell, Run};
 use crate::checkpoint::RunCheckpoints;
 use crate::train::metrics::read_series;
-use crate::train::Config;
+use crate::train::Trainer;
 
 /// The table's columns, in order.
 pub const COLUMNS: [&str; 16] = [
@@ -58,10 +58,9 @@ impl Row {
     /// Reads a finished run's folder into its row.
     pub fn from_run_dir(run: &Run, dir: &Path) -> Result<Row> {
         let ckpt = RunCheckpoints::new(dir);
-        let md = ckpt
-            .latest_metadata()
+        // The config as a resume reads it (a key added since takes the value the run had).
+        let mut cfg = Trainer::checkpoint_config(dir)
             .with_context(|| format!("reading the last checkpoint of {}", dir.display()))?;
-        let mut cfg: Config = serde_json::from_str(md.get("config").context("no config")?)?;
         if let Some(f) = &mut cfg.finetune {
             f.from.clear();
         }
